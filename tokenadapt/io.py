@@ -1,0 +1,324 @@
+"""The token file: safetensors tensors ``[L, M, F]`` per set, plus self-describing JSON.
+
+Layout (format version 1):
+
+- one tensor per set, keyed by the set's name, shape ``(L, M, F)`` where L is the
+  number of selected blocks (layerwise) or 1 (single / shared). Tokens are
+  indexed by layer, never by module path: module paths change between library
+  versions, block indices do not.
+- safetensors metadata ``{"format": "tokenadapt.calibration_tokens",
+  "tokenadapt": <JSON>}`` where the JSON holds ``format_version``,
+  ``tokenadapt_version``, ``model_class``, ``family``, ``num_blocks``, ``dim``,
+  ``sets`` (each set's `TokenSetConfig` plus its ``dtype``) and ``user`` (the
+  caller's metadata).
+
+Loading parses the header with the standard library first (bounds, dtypes,
+offsets) before handing the bytes to safetensors, so a corrupt or hostile file
+fails with `TokenFileError` and never executes code (there is no pickle here).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import struct
+import tempfile
+from collections.abc import Sequence
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from torch import nn
+
+from . import __version__
+from .config import TokenSetConfig
+from .tokens import CalibrationTokens, attach, get_calibration_tokens
+
+FORMAT = "tokenadapt.calibration_tokens"
+FORMAT_VERSION = 1
+MAX_USER_METADATA = 2048  # bytes of JSON; keeps a file within payload + 4 KiB
+_MAX_HEADER = 1 << 20
+_DTYPES = {"F32": (torch.float32, 4), "F16": (torch.float16, 2), "BF16": (torch.bfloat16, 2), "F64": (torch.float64, 8)}
+_DTYPE_NAMES = {v[0]: k for k, v in _DTYPES.items()}
+
+
+class TokenFileError(ValueError):
+    """A file that is not a valid tokenadapt token file (corrupt, truncated, foreign)."""
+
+
+def save_tokens(
+    tokens: CalibrationTokens,
+    path: str | PathLike[str],
+    metadata: dict[str, Any] | None = None,
+    names: Sequence[str] | None = None,
+) -> int:
+    """Write `tokens` to `path` atomically (temp file in the same folder, then rename).
+
+    Returns:
+        The file size in bytes.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot save to {str(path)!r}: folder {str(path.parent)!r} does not exist; create it first")
+    if path.is_dir():
+        raise IsADirectoryError(f"cannot save to {str(path)!r}: it is a folder; give a file name like fisheye.safetensors")
+    selected = list(tokens.names if names is None else names)
+    if not selected:
+        raise ValueError("there are no token sets to save; add one with add_calibration_tokens first")
+    for name in selected:
+        tokens.config(name)  # raises KeyError naming the known sets
+    user = _check_user_metadata(metadata)
+    tensors = {name: tokens[name].detach().to("cpu").contiguous() for name in selected}
+    header = {
+        "format_version": FORMAT_VERSION,
+        "tokenadapt_version": __version__,
+        "model_class": tokens.model_class,
+        "family": tokens.family,
+        "num_blocks": tokens.num_blocks,
+        "dim": tokens.dim,
+        "sets": {
+            name: {**tokens.config(name).to_dict(), "dtype": str(tensors[name].dtype).removeprefix("torch.")}
+            for name in selected
+        },
+        "user": user,
+    }
+    data = st_save(tensors, metadata={"format": FORMAT, "tokenadapt": json.dumps(header, sort_keys=True)})
+    _atomic_write(path, data)
+    return len(data)
+
+
+def _check_user_metadata(metadata: dict[str, Any] | None) -> dict[str, Any]:
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, dict) or not all(isinstance(k, str) for k in metadata):
+        raise TypeError(f"metadata must be a dict with str keys, got {metadata!r}")
+    try:
+        text = json.dumps(metadata, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"metadata must be JSON-serialisable (str, numbers, lists, dicts): {err}") from None
+    if len(text.encode()) > MAX_USER_METADATA:
+        raise ValueError(
+            f"metadata is {len(text.encode())} bytes of JSON; at most {MAX_USER_METADATA} are stored in a "
+            "token file. Keep large records (logs, configs) in a separate file and store its name"
+        )
+    return metadata
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Parse and validate a token file without touching any model.
+
+    Returns:
+        ``(header, tensors)``: the ``tokenadapt`` JSON header (with ``sets``
+        turned into `TokenSetConfig` objects) and the tensors by set name.
+
+    Raises:
+        FileNotFoundError: no such file.
+        TokenFileError: the file is not a valid token file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"token file {str(path)!r} does not exist (or is not a file)")
+    data = path.read_bytes()
+    meta = _parse_safetensors_header(data, path)
+    try:
+        tensors = st_load(data)
+    except Exception as err:  # safetensors raises its own error types
+        raise TokenFileError(f"{path}: safetensors could not read the file: {err}") from None
+    header = _parse_tokenadapt_header(meta, path)
+    for name, cfg in header["sets"].items():
+        tensor = tensors.get(name)
+        if tensor is None:
+            raise TokenFileError(f"{path}: set {name!r} is described but its tensor is missing")
+        if tuple(tensor.shape) != cfg.shape:
+            raise TokenFileError(f"{path}: set {name!r} has shape {tuple(tensor.shape)}; its config says {cfg.shape}")
+        if not torch.isfinite(tensor).all():
+            raise TokenFileError(f"{path}: set {name!r} contains NaN or infinite values")
+    extra = set(tensors) - set(header["sets"])
+    if extra:
+        raise TokenFileError(f"{path}: tensors {sorted(extra)} are not described in the metadata")
+    return header, tensors
+
+
+def _parse_safetensors_header(data: bytes, path: Path) -> dict[str, str]:
+    """Check the safetensors framing by hand; return its ``__metadata__``."""
+    if len(data) < 8:
+        raise TokenFileError(f"{path}: {len(data)} bytes is too short for a safetensors file (truncated?)")
+    (size,) = struct.unpack("<Q", data[:8])
+    if size > min(_MAX_HEADER, len(data) - 8):
+        raise TokenFileError(f"{path}: header length {size} does not fit in a {len(data)}-byte file (not safetensors, or truncated)")
+    try:
+        header = json.loads(data[8 : 8 + size].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise TokenFileError(f"{path}: the safetensors header is not valid JSON (corrupt or not safetensors)") from None
+    if not isinstance(header, dict):
+        raise TokenFileError(f"{path}: the safetensors header is not a JSON object")
+    body = len(data) - 8 - size
+    meta = header.pop("__metadata__", None)
+    end_max = 0
+    for name, entry in header.items():
+        if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data_offsets"}:
+            raise TokenFileError(f"{path}: tensor entry {name!r} is malformed")
+        dtype, shape, offsets = entry["dtype"], entry["shape"], entry["data_offsets"]
+        if dtype not in _DTYPES:
+            raise TokenFileError(f"{path}: tensor {name!r} has dtype {dtype!r}; expected one of {sorted(_DTYPES)}")
+        if not (isinstance(shape, list) and len(shape) == 3 and all(type(s) is int and 0 < s < 1 << 24 for s in shape)):
+            raise TokenFileError(f"{path}: tensor {name!r} has shape {shape!r}; expected [L, M, F] of positive ints")
+        if not (isinstance(offsets, list) and len(offsets) == 2 and all(type(o) is int for o in offsets)):
+            raise TokenFileError(f"{path}: tensor {name!r} has data_offsets {offsets!r}")
+        start, end = offsets
+        numel = shape[0] * shape[1] * shape[2]
+        if not 0 <= start <= end <= body or end - start != numel * _DTYPES[dtype][1]:
+            raise TokenFileError(f"{path}: tensor {name!r} points outside the file's {body} data bytes (truncated?)")
+        end_max = max(end_max, end)
+    if end_max != body:
+        raise TokenFileError(f"{path}: the file has {body} data bytes but its tensors use {end_max} (truncated or padded)")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or not isinstance(meta.get("tokenadapt"), str):
+        raise TokenFileError(
+            f"{path}: this safetensors file is not a tokenadapt token file (no '{FORMAT}' metadata); "
+            "token files are written by CalibrationTokens.save"
+        )
+    return meta
+
+
+def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]:
+    try:
+        header = json.loads(meta["tokenadapt"])
+    except json.JSONDecodeError:
+        raise TokenFileError(f"{path}: the tokenadapt metadata is not valid JSON") from None
+    required = {"format_version", "num_blocks", "dim", "sets", "model_class"}
+    if not isinstance(header, dict) or not required <= set(header):
+        raise TokenFileError(f"{path}: the tokenadapt metadata lacks {sorted(required - set(header or {}))}")
+    if header["format_version"] != FORMAT_VERSION:
+        raise TokenFileError(
+            f"{path}: format_version {header['format_version']!r}; this tokenadapt {__version__} reads "
+            f"version {FORMAT_VERSION}. Upgrade tokenadapt"
+        )
+    sets = header["sets"]
+    if not isinstance(sets, dict) or not sets:
+        raise TokenFileError(f"{path}: the file describes no token sets")
+    configs = {}
+    for name, raw in sets.items():
+        if not isinstance(raw, dict):
+            raise TokenFileError(f"{path}: set {name!r} config is not a JSON object")
+        raw = dict(raw)
+        raw.pop("dtype", None)
+        try:
+            cfg = TokenSetConfig.from_dict(raw)
+        except (TypeError, ValueError) as err:
+            raise TokenFileError(f"{path}: set {name!r} has an invalid config: {err}") from None
+        if cfg.name != name or cfg.dim != header["dim"] or cfg.num_blocks != header["num_blocks"]:
+            raise TokenFileError(f"{path}: set {name!r} config disagrees with the file header")
+        configs[name] = cfg
+    return {**header, "sets": configs}
+
+
+def load_calibration_tokens(
+    model: nn.Module,
+    path: str | PathLike[str],
+    *,
+    names: Sequence[str] | None = None,
+    rename: dict[str, str] | None = None,
+    blocks: Sequence[nn.Module] | None = None,
+    freeze_base: bool = True,
+    expect: dict[str, Any] | None = None,
+) -> CalibrationTokens:
+    """Attach the token sets of a file to `model` (patching it if needed).
+
+    The file is validated against the model before anything changes: on any
+    error the model is exactly as it was.
+
+    Args:
+        model: the model the tokens were trained for (same block count and width).
+        path: a file written by `CalibrationTokens.save`.
+        names: which sets to load (default: all in the file).
+        rename: ``{name_in_file: new_name}``, e.g. to load two files that both
+            call their set ``default``.
+        blocks: the blocks, for models no backend knows (as in `add_calibration_tokens`).
+        freeze_base: freeze the model's own parameters, if this call patches it.
+        expect: optional ``{"mode": ..., "m": ..., "layers": [...]}`` that every
+            loaded set must match, e.g. to refuse a ``single`` file where a
+            ``layerwise`` one is wanted.
+
+    Returns:
+        The model's `CalibrationTokens`; the last loaded set is active.
+
+    Raises:
+        FileNotFoundError, TokenFileError: the file is missing or invalid.
+        ValueError: the file does not fit the model (block count, width, names).
+    """
+    header, tensors = read_token_file(path)
+    selected = list(header["sets"]) if names is None else list(names)
+    for name in selected:
+        if name not in header["sets"]:
+            raise ValueError(f"names={selected}: {name!r} is not in {str(path)!r}, which has {list(header['sets'])}")
+    rename = dict(rename or {})
+    existing = get_calibration_tokens(model)
+    if existing is not None:
+        num_blocks, dim, taken = existing.num_blocks, existing.dim, set(existing.names)
+    else:
+        from .backends import explicit_spec, resolve_blocks
+
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
+        spec = explicit_spec(blocks, None) if blocks is not None else resolve_blocks(model)
+        num_blocks, dim, taken = len(spec.blocks), spec.dim, set()
+    if header["num_blocks"] != num_blocks:
+        raise ValueError(
+            f"{str(path)!r} was made for a {header['num_blocks']}-block model ({header['model_class']}); "
+            f"this model has {num_blocks} blocks. Load it into the model it was trained for"
+        )
+    if header["dim"] != dim:
+        raise ValueError(
+            f"{str(path)!r} holds tokens of width {header['dim']} ({header['model_class']}); this model's "
+            f"blocks are {dim} wide. Load it into the model it was trained for"
+        )
+    configs = []
+    for name in selected:
+        new_name = rename.get(name, name)
+        cfg = TokenSetConfig.from_dict({**header["sets"][name].to_dict(), "name": new_name})
+        _check_expected(cfg, expect or {}, path)
+        if new_name in taken:
+            raise ValueError(
+                f"this model already has a token set named {new_name!r}; load with rename={{{name!r}: 'other_name'}}"
+            )
+        taken.add(new_name)
+        configs.append((cfg, tensors[name]))
+    manager = attach(model, blocks, None, freeze_base)
+    for cfg, tensor in configs:
+        manager._insert(cfg, tensor)
+    return manager
+
+
+def _check_expected(cfg: TokenSetConfig, expect: dict[str, Any], path: str | PathLike[str]) -> None:
+    unknown = set(expect) - {"mode", "m", "layers"}
+    if unknown:
+        raise ValueError(f"expect= has unknown keys {sorted(unknown)}; use mode, m or layers")
+    actual = {"mode": cfg.mode, "m": cfg.m, "layers": list(cfg.layers)}
+    for key, wanted in expect.items():
+        wanted = list(wanted) if key == "layers" else wanted
+        if actual[key] != wanted:
+            raise ValueError(f"{str(path)!r} set {cfg.name!r} has {key}={actual[key]!r}; expected {key}={wanted!r}")
+
+
+def read_metadata(path: str | PathLike[str]) -> dict[str, Any]:
+    """The user metadata stored in a token file (what ``save(metadata=...)`` got)."""
+    header, _ = read_token_file(path)
+    return dict(header.get("user") or {})

@@ -1,0 +1,87 @@
+"""How a block's forward is replaced and restored.
+
+We replace ``forward`` on the block *instance* (an instance attribute shadows the
+class method) rather than wrapping the block in a new module or registering a
+forward hook. Wrapping changes module paths and state-dict keys; hooks, and the
+hooks transformers >= 5 uses to record hidden states, would see the sequence with
+the tokens still in it. With the instance forward replaced, everything outside
+the block, hooks included, sees the original sequence length.
+
+The replacement is a small callable object (not a bound method) so the patched
+model survives `copy.deepcopy` and `pickle` with the tokens still attached.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+
+
+class BlockRunner(Protocol):
+    """What a patched block calls: the token manager."""
+
+    def run_block(
+        self, block: nn.Module, index: int, x: torch.Tensor, args: tuple, kwargs: dict[str, Any]
+    ) -> Any: ...
+
+
+class TokenForward:
+    """The forward installed on a patched block.
+
+    Args:
+        block: the block it is installed on.
+        index: the block's position in the model (0-based).
+        runner: the manager that appends and strips tokens.
+        own_forward: an instance-level forward the block already had (another
+            library's patch), restored by `unpatch_block`; None when the block
+            used its class's forward.
+    """
+
+    def __init__(self, block: nn.Module, index: int, runner: BlockRunner, own_forward: Any) -> None:
+        self.block = block
+        self.index = index
+        self.runner = runner
+        self.own_forward = own_forward
+
+    def __call__(self, x: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+        return self.runner.run_block(self.block, self.index, x, args, kwargs)
+
+    def original(self, *args: Any, **kwargs: Any) -> Any:
+        """Run the block exactly as it ran before patching."""
+        if self.own_forward is not None:
+            return self.own_forward(*args, **kwargs)
+        return type(self.block).forward(self.block, *args, **kwargs)
+
+
+def patched_forward(block: nn.Module) -> TokenForward | None:
+    """The `TokenForward` installed on `block`, or None if it is not patched."""
+    forward = block.__dict__.get("forward")
+    return forward if isinstance(forward, TokenForward) else None
+
+
+def patch_block(block: nn.Module, index: int, runner: BlockRunner) -> None:
+    """Install a `TokenForward` on `block`.
+
+    Raises:
+        ValueError: the block is already patched (by another token manager).
+    """
+    if patched_forward(block) is not None:
+        raise ValueError(
+            f"block {index} ({type(block).__name__}) already carries calibration tokens from another "
+            "manager; call remove() on that one first"
+        )
+    own = block.__dict__.get("forward")
+    # object.__setattr__: a plain instance attribute, never a registered submodule.
+    object.__setattr__(block, "forward", TokenForward(block, index, runner, own))
+
+
+def unpatch_block(block: nn.Module) -> None:
+    """Restore the forward `block` had before `patch_block`."""
+    forward = patched_forward(block)
+    if forward is None:
+        return
+    del block.__dict__["forward"]
+    if forward.own_forward is not None:
+        object.__setattr__(block, "forward", forward.own_forward)

@@ -1,0 +1,446 @@
+"""`CalibrationTokens`: the learnable tokens of one model, and how blocks use them.
+
+One `CalibrationTokens` module exists per patched model. It holds any number of
+named token sets (one per camera), decides per forward pass which set each
+sample uses, and does the append/strip of paper Sec. 3.1 inside each selected
+block: ``block([z ; phi]) = [z' ; phi']``, and only ``z'`` leaves the block.
+
+It is registered on the model (so ``.to()``, ``.half()``, ``deepcopy`` and DDP
+carry the tokens along), but kept out of the model's ``state_dict()``: the
+model's own checkpoint keys and values are exactly what they were. Tokens are
+saved with `CalibrationTokens.save` instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Sequence
+from os import PathLike
+from typing import Any
+
+import torch
+from torch import nn
+
+from .backends import BlockSpec, explicit_spec, resolve_blocks
+from .config import Init, Mode, TokenSetConfig, check_name, normalize_layers
+from .patch import TokenForward, patch_block, patched_forward, unpatch_block
+
+ATTR = "_tokenadapt"  # where the manager hangs on the model
+_PARAM_PREFIX = "tokens_"
+
+Active = str | tuple[str | None, ...] | None
+
+
+class CalibrationTokens(nn.Module):
+    """The calibration tokens attached to one model.
+
+    Create it with `add_calibration_tokens` or `load_calibration_tokens`; do not
+    construct it directly.
+
+    >>> import torch, timm, tokenadapt as ta
+    >>> model = timm.create_model("vit_tiny_patch16_224", pretrained=False, depth=2, img_size=32)
+    >>> tokens = ta.add_calibration_tokens(model, m=4)
+    >>> tokens.num_parameters()  # 2 blocks x 4 tokens x 192 dims
+    1536
+    >>> x = torch.rand(1, 3, 32, 32)
+    >>> with torch.no_grad(), tokens.disabled():
+    ...     off = model(x)
+    >>> tokens.remove()
+    >>> torch.equal(off, model(x).detach())
+    True
+    """
+
+    def __init__(self, spec: BlockSpec, model: nn.Module) -> None:
+        super().__init__()
+        # Plain attributes (object.__setattr__): the blocks and the model must not be
+        # registered as submodules here, or they would appear twice in module trees.
+        object.__setattr__(self, "_spec", spec)
+        object.__setattr__(self, "_root", model)
+        self.model_class = f"{type(model).__module__}.{type(model).__qualname__}"
+        self._configs: dict[str, TokenSetConfig] = {}
+        self._active: Active = None
+        self._enabled = True
+        self._removed = False
+        self._carry: dict[tuple[str, int], torch.Tensor] = {}
+        self._frozen: list[tuple[nn.Parameter, bool]] = []
+
+    # ------------------------------------------------------------------ sets
+    @property
+    def names(self) -> list[str]:
+        """Names of the token sets, in the order they were added."""
+        return list(self._configs)
+
+    @property
+    def num_blocks(self) -> int:
+        """How many transformer blocks the model has."""
+        return len(self._spec.blocks)
+
+    @property
+    def dim(self) -> int:
+        """Token width F (the model's embedding size)."""
+        return self._spec.dim
+
+    @property
+    def family(self) -> str:
+        """The backend that found the blocks (``timm``, ``hf`` or ``explicit``)."""
+        return self._spec.family
+
+    @property
+    def blocks(self) -> tuple[nn.Module, ...]:
+        """The model's transformer blocks, in order."""
+        return self._spec.blocks
+
+    def config(self, name: str) -> TokenSetConfig:
+        """The `TokenSetConfig` of set `name`."""
+        self._check_known(name)
+        return self._configs[name]
+
+    def __getitem__(self, name: str) -> nn.Parameter:
+        """The token tensor of set `name`, shape ``(L, M, F)`` (L = 1 for single/shared)."""
+        self._check_known(name)
+        return getattr(self, _PARAM_PREFIX + name)
+
+    def parameters_of(self, name: str) -> list[nn.Parameter]:
+        """The parameters of one set (what an optimizer for that camera needs)."""
+        return [self[name]]
+
+    def num_parameters(self, name: str | None = None) -> int:
+        """Token parameters of set `name`, or of all sets."""
+        names = self.names if name is None else [name]
+        return sum(self[n].numel() for n in names)
+
+    def add_set(
+        self,
+        name: str,
+        layers: int | Sequence[int] | None,
+        m: int,
+        mode: Mode,
+        init: Init = "normal",
+        init_std: float = 0.02,
+        generator: torch.Generator | None = None,
+    ) -> TokenSetConfig:
+        """Add a token set; see `add_calibration_tokens` for the arguments."""
+        self._check_alive()
+        cfg = TokenSetConfig(
+            name=check_name(name),
+            mode=mode,
+            layers=normalize_layers(layers, self.num_blocks),
+            m=m,
+            dim=self.dim,
+            num_blocks=self.num_blocks,
+            init=init,
+            init_std=float(init_std),
+        )
+        if name in self._configs:
+            raise ValueError(f"name={name!r} already names a token set on this model ({self.names}); pick another name")
+        data = torch.zeros(cfg.shape, dtype=torch.float32)
+        if init == "normal":
+            data.normal_(0.0, cfg.init_std, generator=generator)
+        self._insert(cfg, data)
+        return cfg
+
+    def _insert(self, cfg: TokenSetConfig, data: torch.Tensor) -> None:
+        """Register a validated set with its initial values (any float dtype)."""
+        ref = next(self._spec.blocks[0].parameters(), None)
+        device = ref.device if ref is not None else torch.device("cpu")
+        dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
+        param = nn.Parameter(data.to(device=device, dtype=dtype).clone())
+        self.register_parameter(_PARAM_PREFIX + cfg.name, param)
+        self._configs[cfg.name] = cfg
+        self._active = cfg.name
+
+    def delete_set(self, name: str) -> None:
+        """Remove set `name`; if it was active, no set is active afterwards."""
+        self._check_known(name)
+        del self._configs[name]
+        delattr(self, _PARAM_PREFIX + name)
+        active = self._active
+        if active == name or (isinstance(active, tuple) and name in active):
+            self._active = None
+
+    # ------------------------------------------------------------ selection
+    @property
+    def active(self) -> Active:
+        """The active selection: a set name, a per-sample tuple, or None."""
+        return self._active
+
+    def use(self, selection: str | Sequence[str | None] | None) -> None:
+        """Choose which tokens the next forward passes use.
+
+        Args:
+            selection: a set name (the whole batch), None (no tokens: the base
+                model), or a list with one entry per sample, each a set name or
+                None, for mixed-camera batches.
+        """
+        self._check_alive()
+        if selection is None or isinstance(selection, str):
+            if selection is not None:
+                self._check_known(selection)
+            self._active = selection
+            return
+        if not isinstance(selection, Sequence) or not selection:
+            raise TypeError(
+                f"use({selection!r}): expected a set name, None, or a non-empty list of names/None "
+                "(one per sample)"
+            )
+        for item in selection:
+            if item is not None:
+                self._check_known(item)
+        self._active = tuple(selection)
+
+    @property
+    def enabled(self) -> bool:
+        """False inside `disabled()`: the model then runs exactly as the base model."""
+        return self._enabled
+
+    @contextlib.contextmanager
+    def disabled(self) -> Iterator[None]:
+        """Run the untouched base model inside this block, bit for bit."""
+        previous = self._enabled
+        self._enabled = False
+        try:
+            yield
+        finally:
+            self._enabled = previous
+
+    # ----------------------------------------------------------- lifecycle
+    def remove(self) -> None:
+        """Unpatch the model: restore each block's forward, the requires_grad
+        flags frozen at patch time, and detach this module from the model."""
+        if self._removed:
+            return
+        for block in self._spec.blocks:
+            unpatch_block(block)
+        for param, flag in self._frozen:
+            param.requires_grad_(flag)
+        self._frozen = []
+        root = self._root
+        if root._modules.get(ATTR) is self:
+            del root._modules[ATTR]
+        self._carry.clear()
+        self._removed = True
+
+    def save(
+        self,
+        path: str | PathLike[str],
+        metadata: dict[str, Any] | None = None,
+        names: Sequence[str] | None = None,
+    ) -> int:
+        """Write the token sets to a safetensors file, atomically.
+
+        Args:
+            path: where to write, e.g. ``"fisheye.safetensors"``.
+            metadata: JSON-serialisable user metadata (e.g. ``{"camera": "..."}``),
+                at most 2 KiB once serialised.
+            names: which sets to save (default: all).
+
+        Returns:
+            The file's size in bytes.
+        """
+        from .io import save_tokens
+
+        return save_tokens(self, path, metadata=metadata, names=names)
+
+    def extra_repr(self) -> str:
+        sets = ", ".join(f"{c.name}: {c.mode} m={c.m} layers={list(c.layers)}" for c in self._configs.values())
+        return f"blocks={self.num_blocks}, dim={self.dim}, active={self._active!r}, sets=[{sets}]"
+
+    # ---- state_dict: the model's checkpoint stays exactly the base model's.
+    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
+        if prefix == "":  # tokens.state_dict() called directly: include the tokens
+            super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        if prefix == "":
+            super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ------------------------------------------------------------- forward
+    def forward(self, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("CalibrationTokens is not called directly; call the model it is attached to")
+
+    def run_block(self, block: nn.Module, index: int, x: torch.Tensor, args: tuple, kwargs: dict[str, Any]) -> Any:
+        """The patched forward of block `index`: append, run, strip.
+
+        Args:
+            x: the block's input sequence ``(B, N, F)``.
+        Returns:
+            The block's output with the original length N.
+        """
+        forward: TokenForward = block.__dict__["forward"]
+        active = self._active if self._enabled else None
+        if active is None:
+            return forward.original(x, *args, **kwargs)
+        if isinstance(active, str):
+            return self._run_set(forward, active, x, args, kwargs)
+        return self._run_mixed(forward, active, x, args, kwargs)
+
+    def _run_mixed(
+        self, forward: TokenForward, active: tuple[str | None, ...], x: torch.Tensor, args: tuple, kwargs: dict
+    ) -> Any:
+        if x.shape[0] != len(active):
+            raise ValueError(
+                f"use() was given {len(active)} per-sample selections but the batch has {x.shape[0]} "
+                "samples; pass one entry per sample"
+            )
+        groups: dict[str | None, list[int]] = {}
+        for i, name in enumerate(active):
+            groups.setdefault(name, []).append(i)
+        if len(groups) == 1:
+            (name,) = groups
+            return self._run_set(forward, name, x, args, kwargs)
+        for key, value in [*enumerate(args), *kwargs.items()]:
+            if isinstance(value, torch.Tensor):
+                raise NotImplementedError(
+                    f"mixed-camera batches cannot split the tensor argument {key!r} of "
+                    f"{type(forward.block).__name__}; run one camera per batch"
+                )
+        outputs, order = [], []
+        for name, rows in groups.items():
+            index = torch.tensor(rows, device=x.device)
+            out = self._run_set(forward, name, x.index_select(0, index), args, kwargs)
+            if not isinstance(out, torch.Tensor):
+                raise NotImplementedError(
+                    f"{type(forward.block).__name__} returns {type(out).__name__}; mixed-camera batches "
+                    "need blocks that return a tensor"
+                )
+            outputs.append(out)
+            order.extend(rows)
+        inverse = torch.empty(len(order), dtype=torch.long, device=x.device)
+        inverse[torch.tensor(order, device=x.device)] = torch.arange(len(order), device=x.device)
+        return torch.cat(outputs, dim=0).index_select(0, inverse)  # (B, N, F) in batch order
+
+    def _run_set(self, forward: TokenForward, name: str | None, x: torch.Tensor, args: tuple, kwargs: dict) -> Any:
+        index = forward.index
+        cfg = self._configs.get(name) if name is not None else None
+        if cfg is None or index not in cfg.layers:
+            return forward.original(x, *args, **kwargs)
+        pos = cfg.layers.index(index)
+        param = self[cfg.name]
+        batch, length = x.shape[0], x.shape[1]
+        if cfg.mode == "layerwise":
+            tokens = param[pos].unsqueeze(0).expand(batch, -1, -1)  # (B, M, F)
+        elif cfg.mode == "shared" or pos == 0:
+            tokens = param[0].unsqueeze(0).expand(batch, -1, -1)
+        else:
+            tokens = self._carried(cfg, pos, batch, param)
+        args, kwargs = self._spec.extend_args(args, kwargs, cfg.m, forward.block)
+        out = forward.original(torch.cat([x, tokens.to(x.dtype)], dim=1), *args, **kwargs)  # (B, N+M, F)
+        hidden = out if isinstance(out, torch.Tensor) else out[0]
+        if cfg.mode == "single" and pos + 1 < len(cfg.layers):
+            # Keyed by the producing block, not "the last one", so a block recomputed by
+            # gradient checkpointing reads the same carried tokens as in the forward pass.
+            self._carry[(cfg.name, index)] = hidden[:, length:]
+        stripped = hidden[:, :length]
+        return stripped if isinstance(out, torch.Tensor) else (stripped, *out[1:])
+
+    def _carried(self, cfg: TokenSetConfig, pos: int, batch: int, param: torch.Tensor) -> torch.Tensor:
+        previous = cfg.layers[pos - 1]
+        carried = self._carry.get((cfg.name, previous))
+        if carried is None or carried.shape[0] != batch:
+            raise RuntimeError(
+                f"single-mode set {cfg.name!r} reached block {cfg.layers[pos]} without the tokens of "
+                f"block {previous}; the model must run its blocks in order within one forward pass"
+            )
+        if torch.is_grad_enabled() and param.requires_grad and not carried.requires_grad:
+            raise RuntimeError(
+                "single-mode tokens lose their gradient under reentrant gradient checkpointing; "
+                "use use_reentrant=False (the timm and transformers default) or mode='layerwise'"
+            )
+        return carried
+
+    # -------------------------------------------------------------- checks
+    def _check_known(self, name: object) -> None:
+        if name not in self._configs:
+            raise KeyError(f"no token set named {name!r}; this model has {self.names}")
+
+    def _check_alive(self) -> None:
+        if self._removed:
+            raise RuntimeError("these calibration tokens were removed from their model; add new ones")
+
+
+def get_calibration_tokens(model: nn.Module) -> CalibrationTokens | None:
+    """The `CalibrationTokens` attached to `model`, or None."""
+    found = model._modules.get(ATTR) if isinstance(model, nn.Module) else None
+    return found if isinstance(found, CalibrationTokens) else None
+
+
+def attach(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None, freeze_base: bool) -> CalibrationTokens:
+    """The model's manager, creating and patching it on first use."""
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
+    existing = get_calibration_tokens(model)
+    if existing is not None:
+        if blocks is not None and tuple(blocks) != existing.blocks:
+            raise ValueError("blocks= differs from the blocks this model's tokens already use; use the same blocks")
+        return existing
+    spec = explicit_spec(blocks, dim) if blocks is not None else resolve_blocks(model)
+    for index, block in enumerate(spec.blocks):
+        if patched_forward(block) is not None:
+            raise ValueError(f"block {index} already carries calibration tokens of another model; remove() them first")
+    manager = CalibrationTokens(spec, model)
+    if freeze_base:
+        manager._frozen = [(p, p.requires_grad) for p in model.parameters()]
+    for index, block in enumerate(spec.blocks):
+        patch_block(block, index, manager)
+    for param, _ in manager._frozen:
+        param.requires_grad_(False)
+    model.add_module(ATTR, manager)
+    return manager
+
+
+def add_calibration_tokens(
+    model: nn.Module,
+    layers: int | Sequence[int] | None = None,
+    m: int = 8,
+    mode: Mode = "layerwise",
+    name: str = "default",
+    *,
+    blocks: Sequence[nn.Module] | None = None,
+    dim: int | None = None,
+    init: Init = "normal",
+    init_std: float = 0.02,
+    freeze_base: bool = True,
+    generator: torch.Generator | None = None,
+) -> CalibrationTokens:
+    """Add a set of M learnable tokens to the selected transformer blocks of `model`.
+
+    Each selected block sees its tokens appended to its input sequence
+    ``(B, N, F) -> (B, N+M, F)`` and returns only the first N outputs, so
+    everything outside the blocks keeps its shapes.
+
+    Args:
+        model: a timm or Hugging Face ViT (see the backends), or any model with
+            ``blocks=`` given.
+        layers: block indices (negative count from the end); None = every block.
+        m: tokens per block (M >= 1).
+        mode: ``layerwise`` (paper), ``single`` or ``shared``; see `TokenSetConfig`.
+        name: the set's name; a second call with another name adds another set.
+        blocks: the transformer blocks in order, for models no backend knows.
+        dim: token width for ``blocks=`` when it cannot be inferred.
+        init: ``normal`` (std `init_std`) or ``zeros``.
+        init_std: standard deviation of the normal init.
+        freeze_base: set ``requires_grad=False`` on the model's own parameters
+            (restored by `CalibrationTokens.remove`).
+        generator: random generator for a reproducible init.
+
+    Returns:
+        The model's `CalibrationTokens` (one per model), with the new set active.
+    """
+    probe = explicit_spec(blocks, dim) if blocks is not None else None
+    num_blocks = len(probe.blocks) if probe is not None else None
+    existing = get_calibration_tokens(model)
+    if num_blocks is None:
+        num_blocks = existing.num_blocks if existing is not None else len(_resolve_quietly(model).blocks)
+    # Validate everything before touching the model, so bad input changes nothing.
+    TokenSetConfig(check_name(name), mode, normalize_layers(layers, num_blocks), m, 1, num_blocks, init, init_std)
+    if existing is not None and name in existing.names:
+        raise ValueError(f"name={name!r} already names a token set on this model ({existing.names}); pick another name")
+    manager = attach(model, blocks, dim, freeze_base)
+    manager.add_set(name, layers, m, mode, init=init, init_std=init_std, generator=generator)
+    return manager
+
+
+def _resolve_quietly(model: nn.Module) -> BlockSpec:
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
+    return resolve_blocks(model)
