@@ -288,12 +288,7 @@ class CalibrationTokens(nn.Module):
         if len(groups) == 1:
             (name,) = groups
             return self._run_set(forward, name, x, args, kwargs)
-        for key, value in [*enumerate(args), *kwargs.items()]:
-            if isinstance(value, torch.Tensor):
-                raise NotImplementedError(
-                    f"mixed-camera batches cannot split the tensor argument {key!r} of "
-                    f"{type(forward.block).__name__}; run one camera per batch"
-                )
+        self._spec.check_split(args, kwargs, forward.block)
         outputs, order = [], []
         for name, rows in groups.items():
             index = torch.tensor(rows, device=x.device)

@@ -36,6 +36,17 @@ def reject_tensor_args(args: tuple, kwargs: dict, m: int, block: nn.Module) -> t
     return args, kwargs
 
 
+def reject_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+    """Default check before a mixed-camera batch is split into per-camera groups:
+    a tensor argument may be sized by the batch, and we cannot know how to split it."""
+    for key, value in [*enumerate(args), *kwargs.items()]:
+        if isinstance(value, torch.Tensor):
+            raise NotImplementedError(
+                f"mixed-camera batches cannot split the tensor argument {key!r} of "
+                f"{type(block).__name__}; run one camera per batch"
+            )
+
+
 @dataclass(frozen=True)
 class BlockSpec:
     """Where a model's transformer blocks are.
@@ -47,12 +58,15 @@ class BlockSpec:
         family: the backend name that found them (recorded in token files).
         extend_args: adapts the block's extra call arguments to the longer
             sequence (see `ExtendArgs`).
+        check_split: raises if the block's extra arguments cannot be shared by
+            the per-camera groups of a mixed batch.
     """
 
     blocks: tuple[nn.Module, ...]
     dim: int
     family: str
     extend_args: ExtendArgs = reject_tensor_args
+    check_split: Callable[[tuple, dict, nn.Module], None] = reject_split
 
 
 @dataclass(frozen=True)

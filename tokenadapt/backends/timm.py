@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_tensor_args
+from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_split, reject_tensor_args
 
 # Classes whose blocks take (x) or (x, attn_mask=None) and nothing sized by N.
 _PLAIN = {"VisionTransformer", "VisionTransformerDistilled"}
@@ -47,6 +47,14 @@ def _extend_rope(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[t
     return args, {**rest, "rope": torch.cat([sin, cos], dim=-1)}
 
 
+def _check_rope_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+    """The rotary table ``(N, 2D)`` or ``(H, N, 2D)`` is the same for every sample."""
+    rope = kwargs.get("rope", args[0] if args else None)
+    if rope is not None and rope.dim() > 3:
+        raise NotImplementedError(f"{type(block).__name__}: a per-sample rotary table cannot be split by camera")
+    reject_split(args[1:] if "rope" not in kwargs else args, {k: v for k, v in kwargs.items() if k != "rope"}, block)
+
+
 def _resolve(model: nn.Module) -> BlockSpec:
     name = type(model).__name__
     if name in _REFUSED:
@@ -63,7 +71,7 @@ def _resolve(model: nn.Module) -> BlockSpec:
     items = tuple(blocks)
     dim = int(getattr(model, "embed_dim", 0)) or infer_dim(items)
     if name in _ROPE:
-        return BlockSpec(items, dim, "timm", _extend_rope)
+        return BlockSpec(items, dim, "timm", _extend_rope, _check_rope_split)
     return BlockSpec(items, dim, "timm")
 
 

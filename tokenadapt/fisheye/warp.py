@@ -1,0 +1,210 @@
+"""Warps between camera frames: ``T`` (perspective -> fisheye) and ``T^-1`` (fisheye -> perspective).
+
+Both cameras share the optical centre and axes, so a warp is a pure resampling: for every pixel of
+the destination frame, ``dst.unproject`` gives its ray and ``src.project`` the source pixel to read.
+Depth values need no change under such a warp (z-depth, ray distance and disparity of a 3-D point
+are the same in both frames; see ``depth`` for converting between them).
+
+Resampling uses ``torch.nn.functional.grid_sample`` with ``align_corners=False``, which matches the
+OpenCV pixel-centre convention used by the cameras: pixel ``i`` has centre ``i`` and the image spans
+``[-0.5, W - 0.5]``. Modes:
+
+- ``"bilinear"``: for images. With a ``valid`` mask, an output is valid only if all four taps are.
+- ``"nearest"``: for depth; never mixes values.
+- ``"masked_bilinear"``: for depth; bilinear weights renormalized over the valid taps, so valid and
+  invalid values never blend across the mask's edge (values across a depth discontinuity inside the
+  valid region still blend; use ``"nearest"`` where that matters).
+
+Grids are computed once per camera pair: ``WarpGrid`` holds one explicitly, and the two functions
+keep the last few in a small cache keyed by camera identity (cameras are immutable).
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections import OrderedDict
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+from tokenadapt.fisheye._checks import check_choice
+from tokenadapt.fisheye.camera import Camera, pixel_rays
+
+Mode = Literal["nearest", "bilinear", "masked_bilinear"]
+_MODES = ("nearest", "bilinear", "masked_bilinear")
+_CACHE_SIZE = 8
+_cache: OrderedDict[tuple[int, int], tuple[weakref.ref, weakref.ref, "WarpGrid"]] = OrderedDict()
+
+
+class WarpGrid:
+    """Where every pixel of ``dst``'s frame reads from ``src``'s image; build once, apply to many batches.
+
+    Attributes:
+        pixels: source pixel coordinates ``(H, W, 2)`` or ``(B, H, W, 2)`` per destination pixel, in the
+            layout of ``cv2.fisheye.initUndistortRectifyMap``'s maps.
+        valid: ``(H, W)`` or ``(B, H, W)`` bool: the destination pixel has a ray, the source camera
+            images it, and it lands on the source image.
+        grid: the same coordinates normalized for ``grid_sample`` (``align_corners=False``).
+
+    >>> from tokenadapt.fisheye import KannalaBrandt, Pinhole
+    >>> src, dst = Pinhole.from_fov(90.0, 64, 48), KannalaBrandt.equidistant(120.0, 64, 48)
+    >>> warp = WarpGrid(src, dst)
+    >>> out, valid = warp.apply(torch.rand(2, 3, 48, 64))
+    >>> out.shape, valid.shape
+    (torch.Size([2, 3, 48, 64]), torch.Size([2, 48, 64]))
+    """
+
+    def __init__(self, src: Camera, dst: Camera) -> None:
+        for name, cam in (("src", src), ("dst", dst)):
+            if not isinstance(cam, Camera):
+                raise TypeError(f"{name} has type {type(cam).__name__}; expected a tokenadapt.fisheye Camera")
+        if src.batch_shape and dst.batch_shape and src.batch_shape != dst.batch_shape:
+            raise ValueError(f"src holds a batch of {src.batch_shape[0]} cameras and dst of "
+                             f"{dst.batch_shape[0]}; give both the same B, or one unbatched camera")
+        self.src_size, self.dst_size = (src.width, src.height), (dst.width, dst.height)
+        self.batch_shape = src.batch_shape or dst.batch_shape
+        rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
+        if src.batch_shape and not dst.batch_shape:
+            rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
+        pixels, in_model = src.project(rays)  # (B?, H, W, 2)
+        self.pixels = pixels
+        self.valid = valid & in_model & src.in_image(pixels)
+        size = torch.tensor([src.width, src.height], dtype=pixels.dtype, device=pixels.device)
+        grid = (2 * pixels + 1) / size - 1
+        # Invalid entries read the centre: finite, and masked out of the result anyway.
+        self.grid = torch.where(self.valid[..., None], grid, torch.zeros_like(grid))
+
+    def apply(self, x: torch.Tensor, mode: Mode = "bilinear", valid: torch.Tensor | None = None,
+              fill: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Resample ``x`` ``(N, C, H_src, W_src)`` to ``(N, C, H_dst, W_dst)``; returns ``(out, valid)``.
+
+        Args:
+            x: source images or maps. With a batched grid ``N`` must equal its ``B``.
+            mode: ``"bilinear"``, ``"nearest"`` or ``"masked_bilinear"`` (see the module docstring).
+            valid: optional ``(N, H_src, W_src)`` bool mask of the source values to trust.
+            fill: the value written where the result is invalid.
+
+        Returns:
+            ``out`` ``(N, C, H_dst, W_dst)`` and ``valid`` ``(N, H_dst, W_dst)``.
+        """
+        check_choice(mode, "mode", _MODES)
+        if not isinstance(x, torch.Tensor) or x.ndim != 4 or (x.shape[-1], x.shape[-2]) != self.src_size:
+            shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ValueError(f"x has shape {shape}; expected (N, C, {self.src_size[1]}, {self.src_size[0]}), "
+                             f"the source camera's height and width")
+        n, c = x.shape[:2]
+        if self.batch_shape and n != self.batch_shape[0]:
+            raise ValueError(f"x holds a batch of {n} but the warp has one camera per sample for "
+                             f"{self.batch_shape[0]}; pass {self.batch_shape[0]} samples")
+        if valid is not None and (valid.shape != (n,) + x.shape[2:] or valid.dtype != torch.bool):
+            raise ValueError(f"valid has shape {tuple(valid.shape)} and dtype {valid.dtype}; expected a "
+                             f"bool mask of shape {(n,) + tuple(x.shape[2:])}")
+        if not x.is_floating_point():
+            raise TypeError(f"x has dtype {x.dtype}; expected a floating dtype, e.g. x.float()")
+        grid = self.grid.to(device=x.device, dtype=x.dtype)
+        geo_valid = self.valid.to(x.device)
+        if not self.batch_shape:
+            geo_valid = geo_valid.expand((n,) + geo_valid.shape)
+        if mode == "masked_bilinear":
+            m = torch.ones_like(x[:, :1]) if valid is None else valid[:, None].to(x.dtype)
+            both = self._sample(torch.cat([x * m, m], 1), grid, "bilinear")  # one pass for values and weights
+            num, den = both[:, :c], both[:, c:]
+            ok = den[:, 0] > 1e-4
+            out = num / torch.where(ok[:, None], den, torch.ones_like(den))
+        else:
+            if valid is not None:
+                x = torch.cat([x, valid[:, None].to(x.dtype)], 1)
+            out = self._sample(x, grid, mode)
+            if valid is not None:
+                out, w = out[:, :c], out[:, c]
+                ok = w >= 1 - 1e-4 if mode == "bilinear" else w > 0.5
+            else:
+                ok = torch.ones_like(geo_valid)
+        ok = ok & geo_valid
+        out = torch.where(ok[:, None], out, torch.full_like(out, fill))
+        return out, ok
+
+    def _sample(self, x: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
+        n, c, h, w = x.shape
+        if self.batch_shape:
+            return F.grid_sample(x, grid, mode=mode, padding_mode="border", align_corners=False)
+        # One grid for the whole batch: fold the batch into channels, so the grid is read once.
+        out = F.grid_sample(x.reshape(1, n * c, h, w), grid[None], mode=mode, padding_mode="border",
+                            align_corners=False)
+        return out.reshape(n, c, *out.shape[-2:])
+
+
+def warp_grid(src: Camera, dst: Camera) -> WarpGrid:
+    """The ``WarpGrid`` from ``src`` to ``dst``, from a small cache keyed by the two camera objects.
+
+    Cameras whose parameters require gradients are not cached.
+    """
+    if any(p.requires_grad for cam in (src, dst) for p in cam.params().values()):
+        return WarpGrid(src, dst)
+    key = (id(src), id(dst))
+    hit = _cache.get(key)
+    if hit is not None and hit[0]() is src and hit[1]() is dst:
+        _cache.move_to_end(key)
+        return hit[2]
+    grid = WarpGrid(src, dst)
+    _cache[key] = (weakref.ref(src), weakref.ref(dst), grid)
+    while len(_cache) > _CACHE_SIZE:
+        _cache.popitem(last=False)
+    return grid
+
+
+def perspective_to_fisheye(images: torch.Tensor, src: Camera, dst: Camera, *, mode: Mode = "bilinear",
+                           valid: torch.Tensor | None = None, fill: float = 0.0
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``T``: synthesize fisheye images from perspective ones.
+
+    Args:
+        images: ``(B, C, H, W)`` or ``(C, H, W)`` in ``src``'s frame (usually a ``Pinhole``).
+        src: the camera the images were taken with.
+        dst: the fisheye camera to synthesize (usually a ``KannalaBrandt``), ``()`` or ``(B,)`` batched.
+        mode: ``"bilinear"`` (default), ``"nearest"`` or ``"masked_bilinear"``.
+        valid: optional ``(B, H, W)`` or ``(H, W)`` mask of trusted source pixels.
+        fill: value of the invalid output pixels.
+
+    Returns:
+        ``(images, valid)``: ``(B, C, H', W')`` or ``(C, H', W')`` in ``dst``'s frame, and the mask of
+        pixels that see the source image, ``(B, H', W')`` or ``(H', W')``.
+    """
+    unbatched = isinstance(images, torch.Tensor) and images.ndim == 3
+    if unbatched:
+        images, valid = images[None], None if valid is None else valid[None]
+    out, ok = warp_grid(src, dst).apply(images, mode, valid, fill)
+    return (out[0], ok[0]) if unbatched else (out, ok)
+
+
+def fisheye_to_perspective(maps: torch.Tensor, src: Camera, dst: Camera, *, mode: Mode = "masked_bilinear",
+                           valid: torch.Tensor | None = None, fill: float = 0.0
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``T^-1``: bring maps predicted on fisheye images (e.g. depth) back to the perspective frame.
+
+    Gradients flow to ``maps`` (not to the cameras through the cached grid).
+
+    Args:
+        maps: ``(B, H, W)`` or ``(B, C, H, W)`` in ``src``'s frame.
+        src: the fisheye camera of the maps, ``()`` or ``(B,)`` batched.
+        dst: the perspective camera to return to (usually the ``Pinhole`` the input came from).
+        mode: ``"masked_bilinear"`` (default), ``"nearest"`` or ``"bilinear"``.
+        valid: optional ``(B, H, W)`` mask of trusted values, e.g. ``perspective_to_fisheye``'s.
+        fill: value of the invalid output pixels.
+
+    Returns:
+        ``(maps, valid)`` in ``dst``'s frame, with the layout of the input, and ``(B, H', W')``.
+
+    >>> from tokenadapt.fisheye import KannalaBrandt, Pinhole
+    >>> pin, fish = Pinhole.from_fov(90.0, 32, 32), KannalaBrandt.equidistant(90.0, 32, 32)
+    >>> depth = torch.full((2, 32, 32), 3.0, requires_grad=True)
+    >>> back, valid = fisheye_to_perspective(depth, fish, pin)
+    >>> back.shape, torch.allclose(back[valid], torch.tensor(3.0))
+    (torch.Size([2, 32, 32]), True)
+    """
+    squeeze = isinstance(maps, torch.Tensor) and maps.ndim == 3
+    if squeeze:
+        maps = maps[:, None]
+    out, ok = warp_grid(src, dst).apply(maps, mode, valid, fill)
+    return (out[:, 0] if squeeze else out), ok

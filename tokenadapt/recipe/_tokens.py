@@ -1,0 +1,57 @@
+"""Run a model as the base model, with what it carries, or with a token file loaded for a while."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from tokenadapt.models.base import DepthAdapter
+
+__all__ = ["base_model", "check_token_files", "with_token_file"]
+
+
+def _attached(adapter: DepthAdapter) -> Any:
+    from tokenadapt.tokens import get_calibration_tokens
+
+    return get_calibration_tokens(adapter.model)
+
+
+@contextlib.contextmanager
+def base_model(adapter: DepthAdapter) -> Iterator[None]:
+    """Inside: the exact base model (tokens the model carries, if any, are disabled)."""
+    tokens = _attached(adapter)
+    with tokens.disabled() if tokens is not None else contextlib.nullcontext():
+        yield
+
+
+@contextlib.contextmanager
+def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iterator[Any]:
+    """Inside: the model with the tokens of ``path`` loaded; afterwards they are removed again."""
+    if _attached(adapter) is not None:
+        raise ValueError(
+            f"cannot load {str(path)!r}: the model already carries calibration tokens; call "
+            "tokens.remove() first, or evaluate the attached tokens without passing token files"
+        )
+    import tokenadapt
+
+    tokens = tokenadapt.load_calibration_tokens(adapter.model, path, blocks=adapter.blocks)
+    try:
+        yield tokens
+    finally:
+        tokens.remove()
+
+
+def check_token_files(paths: Any) -> list[Path]:
+    """Token file paths as a list, each checked to exist (before any slow work starts)."""
+    if paths is None:
+        return []
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    files = [Path(p) for p in paths]
+    for file in files:
+        if not file.is_file():
+            raise FileNotFoundError(f"token file {str(file)!r} does not exist; pass paths written by tokens.save()")
+    return files

@@ -1,0 +1,139 @@
+"""Inference: images in, depth maps out (``.npy`` and a colorized ``.png``), with or without tokens.
+
+Prediction never needs the camera's intrinsics: calibration tokens are trained across many
+fisheye cameras, so the same tokens serve any of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tokenadapt.models.base import DepthAdapter, OutputKind, as_adapter
+from tokenadapt.recipe._io import save_npy, save_png
+from tokenadapt.recipe._tokens import check_token_files, with_token_file
+from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image
+
+__all__ = ["colorize", "infer", "predict"]
+
+
+def infer(adapter: DepthAdapter, images: torch.Tensor, *, size: tuple[int, int] | None = None) -> torch.Tensor:
+    """Predict at a size the model accepts, returned at the images' own size.
+
+    Args:
+        adapter: the depth model.
+        images: ``(B, 3, H, W)`` in ``[0, 1]``, any ``H, W``.
+        size: the ``(h, w)`` the model runs at; ``None`` picks the nearest valid size
+            (:meth:`DepthAdapter.valid_size`), i.e. ``(H, W)`` itself when it fits.
+
+    Returns:
+        The native prediction ``(B, H, W)`` (disparity or depth, see ``adapter.output_kind``).
+        Gradients flow; wrap the call in ``torch.no_grad()`` for inference.
+    """
+    height, width = images.shape[-2:]
+    target = tuple(size) if size is not None else adapter.valid_size(height, width)
+    x = images
+    if target != (height, width):
+        x = F.interpolate(images, size=target, mode="bilinear", align_corners=False, antialias=True)
+    out = adapter(x)  # (B, h, w)
+    if target != (height, width):
+        out = F.interpolate(out[:, None], size=(height, width), mode="bilinear", align_corners=False)[:, 0]
+    return out
+
+
+def colorize(prediction: np.ndarray, *, kind: OutputKind = "disparity", cmap: str = "magma") -> np.ndarray:
+    """A ``(H, W)`` prediction as an RGB ``uint8`` image ``(H, W, 3)``; near is bright.
+
+    Values are stretched between their 2nd and 98th percentiles (of disparity, i.e. ``1 / depth``
+    for ``kind="depth"``), so the picture does not depend on the prediction's scale.
+
+    >>> colorize(np.array([[1.0, 2.0], [3.0, 4.0]])).shape
+    (2, 2, 3)
+    """
+    from matplotlib import colormaps
+
+    values = np.asarray(prediction, dtype=np.float64)
+    if kind == "depth":
+        values = 1.0 / np.clip(values, 1e-6, None)
+    finite = values[np.isfinite(values)]
+    low, high = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
+    scaled = np.clip((values - low) / max(high - low, 1e-12), 0, 1)
+    rgb = colormaps[cmap](np.nan_to_num(scaled))[..., :3]
+    return (rgb * 255 + 0.5).astype(np.uint8)
+
+
+def _collect(inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[tuple[Path, str]]:
+    # (file, output name relative to out_dir without extension)
+    items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
+    found: list[tuple[Path, str]] = []
+    for item in items:
+        path = Path(item)
+        if path.is_dir():
+            files = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+            if not files:
+                raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {str(path)!r}")
+            found += [(f, f.relative_to(path).with_suffix("").as_posix()) for f in files]
+        elif path.is_file():
+            found.append((path, path.stem))
+        else:
+            raise FileNotFoundError(f"input {str(path)!r} is neither an image file nor a folder")
+    return found
+
+
+def predict(
+    model: DepthAdapter | nn.Module | str | os.PathLike[str],
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    *,
+    tokens: str | os.PathLike[str] | None = None,
+    size: tuple[int, int] | None = None,
+    device: torch.device | str | None = None,
+    cmap: str = "magma",
+) -> list[dict[str, Any]]:
+    """Predict depth for image files or folders and write ``<name>.npy`` and ``<name>.png``.
+
+    Args:
+        model: an adapter, a depth model, or a local Hugging Face checkpoint directory.
+        inputs: an image, a folder (searched recursively; sub-folders are kept in the output
+            names), or a list of either.
+        out_dir: where the outputs go; created if needed.
+        tokens: a token file to load for the run (removed afterwards); ``None`` runs the model
+            as it is (the base model, or with the tokens it already carries).
+        size: run the model at this ``(h, w)``; ``None`` uses each image's nearest valid size.
+        device: run on this device (the model is moved there).
+        cmap: matplotlib colormap of the PNGs.
+
+    Returns:
+        One record per image: ``{"image", "npy", "png": Path, "shape": (H, W), "kind": str}``.
+        The ``.npy`` holds the native prediction ``(H, W)`` float32 at the image's resolution.
+    """
+    adapter = as_adapter(model)
+    token_file = check_token_files(tokens)
+    files = _collect(inputs)
+    out = Path(out_dir)
+    sources = {f.resolve() for f, _ in files}
+    for _, name in files:
+        for suffix in (".npy", ".png"):
+            if (out / f"{name}{suffix}").resolve() in sources:
+                raise ValueError(f"out_dir {str(out)!r} would overwrite input {name}{suffix}; choose another out_dir")
+    if device is not None:
+        adapter.model.to(device)
+    records = []
+    with with_token_file(adapter, token_file[0]) if token_file else contextlib.nullcontext(), torch.no_grad():
+        for file, name in files:
+            try:
+                image = load_image(file)
+            except Exception as err:
+                raise ValueError(f"cannot read image {file}: {err}") from err
+            pred = infer(adapter, image[None], size=size)[0].float().cpu().numpy()  # (H, W)
+            npy = save_npy(out / f"{name}.npy", pred.astype(np.float32))
+            png = save_png(out / f"{name}.png", colorize(pred, kind=adapter.output_kind, cmap=cmap))
+            records.append({"image": file, "npy": npy, "png": png, "shape": pred.shape, "kind": adapter.output_kind})
+    return records

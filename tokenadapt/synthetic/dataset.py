@@ -1,0 +1,102 @@
+"""A torch ``Dataset`` of renders: image, z-depth, ray distance and validity, deterministic by seed."""
+
+from __future__ import annotations
+
+from typing import Callable, Literal, Union
+
+import torch
+from torch.utils.data import Dataset
+
+from tokenadapt.synthetic.render import camera_rays, render
+from tokenadapt.synthetic.scenes import sample_scene
+
+__all__ = ["CameraSpec", "SyntheticDepthDataset", "random_pinhole"]
+
+CameraSpec = Union[object, Callable[[torch.Generator], object]]
+"""A ``tokenadapt.fisheye`` camera, or a function that draws one from a generator."""
+
+
+def random_pinhole(
+    width: int, height: int, fov_deg: tuple[float, float] = (50.0, 80.0)
+) -> Callable[[torch.Generator], object]:
+    """A camera spec drawing centred pinholes with a horizontal FOV uniform in ``fov_deg``.
+
+    Training on a range of focal lengths is what real perspective datasets look like; it does not
+    blur the depth cues, because a global scale of disparity is invisible to the affine-invariant
+    loss.
+    """
+    from tokenadapt.fisheye import Pinhole
+
+    lo, hi = fov_deg
+
+    def draw(gen: torch.Generator) -> object:
+        fov = lo + (hi - lo) * float(torch.rand((), generator=gen, dtype=torch.float64))
+        return Pinhole.from_fov(fov, width, height)
+
+    return draw
+
+
+class SyntheticDepthDataset(Dataset):
+    """``n`` renders of scene family ``family`` through ``camera``; item ``i`` depends only on ``(seed, i)``.
+
+    Each item is a dict: ``image (3, H, W)`` float in [0, 1], ``depth (H, W)`` z-depth (0 where
+    not hit), ``raydist (H, W)``, ``valid (H, W)`` bool (see ``tokenadapt.synthetic.render``).
+
+    Args:
+        family: ``"room"``, ``"street"``, or ``"mixed"`` (even items rooms, odd items streets).
+        camera: a camera, or a function of a ``torch.Generator`` that returns one per item.
+        n: number of items.
+        seed: selects the scenes; use different seeds for training and evaluation sets.
+
+    >>> from tokenadapt.fisheye import KannalaBrandt
+    >>> ds = SyntheticDepthDataset("street", KannalaBrandt.equidistant(180.0, 32, 32), n=2, seed=0)
+    >>> item = ds[1]
+    >>> item["image"].shape, item["valid"].dtype
+    (torch.Size([3, 32, 32]), torch.bool)
+    """
+
+    def __init__(
+        self, family: Literal["room", "street", "mixed"], camera: CameraSpec, n: int, seed: int = 0
+    ) -> None:
+        if family not in ("room", "street", "mixed"):
+            raise ValueError(f"family={family!r}; expected 'room', 'street' or 'mixed'")
+        if n < 0:
+            raise ValueError(f"n={n} must be >= 0")
+        self.family, self.camera, self.n, self.seed = family, camera, int(n), int(seed)
+        self._fixed_rays = None if callable(camera) and not hasattr(camera, "unproject") else camera_rays(camera)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def scene_seed(self, index: int) -> int:
+        """The seed of item ``index``'s scene (also drives its camera draw)."""
+        return self.seed * 1_000_003 + index
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not 0 <= index < self.n:
+            raise IndexError(f"index {index} out of range for a dataset of {self.n} renders")
+        family = self.family if self.family != "mixed" else ("room", "street")[index % 2]
+        scene = sample_scene(family, self.scene_seed(index))
+        if self._fixed_rays is not None:
+            rays, ray_valid = self._fixed_rays
+        else:
+            gen = torch.Generator().manual_seed(self.scene_seed(index) + 7919)
+            rays, ray_valid = camera_rays(self.camera(gen))
+        out = render(scene, rays, ray_valid)
+        return {"image": out.rgb, "depth": out.zdepth, "raydist": out.raydist, "valid": out.valid}
+
+    def stack(self, progress: bool = False) -> dict[str, torch.Tensor]:
+        """Render every item once: ``image (n, 3, H, W)`` uint8 (to save memory), the rest ``(n, H, W)``."""
+        items = range(self.n)
+        if progress:
+            from tqdm import tqdm
+
+            items = tqdm(items, desc=f"render {self.family}", mininterval=5)
+        out: dict[str, list[torch.Tensor]] = {"image": [], "depth": [], "raydist": [], "valid": []}
+        for i in items:
+            item = self[i]
+            out["image"].append((item["image"] * 255).round().to(torch.uint8))
+            for key in ("depth", "raydist", "valid"):
+                out[key].append(item[key])
+        return {k: torch.stack(v) if v else torch.empty(0) for k, v in out.items()}
+

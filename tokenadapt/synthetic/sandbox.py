@@ -1,0 +1,236 @@
+"""The sandbox depth model: a small DPT on timm ViT blocks, trained on pinhole renders only.
+
+It stands in for a real foundational depth model (MiDaS, Depth Anything), which no machine of
+this project can download. Its layout is what the calibration-token core expects of a ViT:
+
+- ``self.blocks`` is an ``nn.ModuleList`` of ``timm.models.vision_transformer.Block`` run as
+  ``for blk in self.blocks: x = blk(x)`` on a ``(B, N, C)`` sequence (no class token, no masks);
+- DPT features are read inside that loop from the outputs of the ``taps`` blocks, keeping only
+  the first ``N`` tokens, so tokens appended by the core are dropped before reassembly;
+- the output is relative inverse depth (``output_kind = "disparity"``) of shape ``(B, H, W)``
+  for images ``(B, 3, H, W)`` in [0, 1] whose sides are multiples of ``patch_size``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+__all__ = ["SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_model", "save_sandbox_model"]
+
+
+@dataclass(frozen=True)
+class SandboxConfig:
+    """Architecture of the sandbox model (saved as JSON in the weights file's metadata)."""
+
+    img_size: int = 96  # side of the training images; position embeddings are stored for it
+    patch_size: int = 8
+    embed_dim: int = 192
+    depth: int = 8  # number of transformer blocks
+    num_heads: int = 3
+    mlp_ratio: float = 4.0
+    taps: tuple[int, ...] = (1, 3, 5, 7)  # blocks whose outputs feed the DPT decoder
+    features: int = 64  # decoder width
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SandboxConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown SandboxConfig keys {unknown}; expected a subset of {sorted(known)}")
+        data = dict(data)
+        if "taps" in data:
+            data["taps"] = tuple(data["taps"])
+        return cls(**data)
+
+
+class _ResidualConv(nn.Module):
+    """DPT's residual conv unit: ``x + conv(relu(conv(relu(x))))``."""
+
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(ch, ch, 3, padding=1)
+        self.conv2 = nn.Conv2d(ch, ch, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class _Fusion(nn.Module):
+    """DPT fusion block: merge the coarser path into a skip, refine, resample to ``size``."""
+
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.skip = _ResidualConv(ch)
+        self.refine = _ResidualConv(ch)
+        self.out = nn.Conv2d(ch, ch, 1)
+
+    def forward(self, coarse: torch.Tensor, skip: torch.Tensor | None, size: tuple[int, int]) -> torch.Tensor:
+        x = coarse if skip is None else coarse + self.skip(skip)
+        x = self.refine(x)
+        return self.out(F.interpolate(x, size=size, mode="bilinear", align_corners=False))
+
+
+class SandboxDepthModel(nn.Module):
+    """ViT encoder (patch ``p``) + DPT decoder; taps reassembled at strides ``p/2, p, 2p, 4p``.
+
+    Args:
+        config: the architecture; defaults give about 4 M parameters.
+
+    >>> model = SandboxDepthModel(SandboxConfig(depth=2, taps=(0, 1, 1, 1), embed_dim=48, num_heads=2))
+    >>> model(torch.rand(1, 3, 64, 80)).shape
+    torch.Size([1, 64, 80])
+    """
+
+    output_kind = "disparity"
+    num_prefix_tokens = 0
+
+    def __init__(self, config: SandboxConfig | None = None, device=None, dtype=None) -> None:
+        super().__init__()
+        from timm.models.vision_transformer import Block
+
+        cfg = config or SandboxConfig()
+        if len(cfg.taps) != 4 or not all(0 <= t < cfg.depth for t in cfg.taps):
+            raise ValueError(f"taps={cfg.taps} must be 4 block indices in [0, {cfg.depth}) for a {cfg.depth}-block model")
+        if cfg.img_size % cfg.patch_size:
+            raise ValueError(f"img_size={cfg.img_size} is not a multiple of patch_size={cfg.patch_size}")
+        self.config = cfg
+        self.patch_size, self.embed_dim = cfg.patch_size, cfg.embed_dim
+        kw = {"device": device, "dtype": dtype}
+        c, f = cfg.embed_dim, cfg.features
+        grid = cfg.img_size // cfg.patch_size
+        self.patch_embed = nn.Conv2d(3, c, cfg.patch_size, stride=cfg.patch_size, **kw)
+        self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, c, **kw) * 0.02)
+        self.blocks = nn.ModuleList(
+            [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
+        )
+        self.tap_norms = nn.ModuleList([nn.LayerNorm(c, **kw) for _ in range(4)])
+        widths = (f // 2, f, f * 2, f * 2)
+        self.reassemble = nn.ModuleList(
+            [
+                nn.Sequential(nn.Conv2d(c, widths[0], 1, **kw), nn.ConvTranspose2d(widths[0], widths[0], 2, stride=2, **kw)),
+                nn.Conv2d(c, widths[1], 1, **kw),
+                nn.Sequential(nn.Conv2d(c, widths[2], 1, **kw), nn.Conv2d(widths[2], widths[2], 3, stride=2, padding=1, **kw)),
+                nn.Sequential(nn.Conv2d(c, widths[3], 1, **kw), nn.Conv2d(widths[3], widths[3], 3, stride=4, padding=1, **kw)),
+            ]
+        )
+        self.project = nn.ModuleList([nn.Conv2d(w, f, 3, padding=1, bias=False, **kw) for w in widths])
+        self.fusion = nn.ModuleList([_Fusion(f) for _ in range(4)])
+        self.head = nn.Sequential(
+            nn.Conv2d(f, f // 2, 3, padding=1, **kw),
+            nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
+            nn.Conv2d(f // 2, 32, 3, padding=1, **kw),
+            nn.ReLU(),
+            nn.Conv2d(32, 1, 1, **kw),
+        )
+        self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
+
+    def _pos_embed(self, gh: int, gw: int) -> torch.Tensor:
+        """Position embeddings ``(1, gh * gw, C)``, bicubically resized from the training grid."""
+        grid = self.config.img_size // self.patch_size
+        if (gh, gw) == (grid, grid):
+            return self.pos_embed
+        pos = self.pos_embed.reshape(1, grid, grid, -1).permute(0, 3, 1, 2)
+        pos = F.interpolate(pos, size=(gh, gw), mode="bicubic", align_corners=False)
+        return pos.permute(0, 2, 3, 1).reshape(1, gh * gw, -1)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """Relative disparity ``(B, H, W)`` (non-negative) of images ``(B, 3, H, W)`` in [0, 1]."""
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must have shape (B, 3, H, W), got {tuple(images.shape)}")
+        b, _, h, w = images.shape
+        p = self.patch_size
+        if h % p or w % p:
+            raise ValueError(f"image size {h}x{w} is not a multiple of patch_size={p}; crop or resize it")
+        gh, gw = h // p, w // p
+        x = self.patch_embed((images - self.mean) / self.std)  # (B, C, gh, gw)
+        x = x.flatten(2).transpose(1, 2) + self._pos_embed(gh, gw)  # (B, N, C)
+        n = x.shape[1]
+        taps = []
+        for i, blk in enumerate(self.blocks):
+            x = blk(x)
+            if i in self.config.taps:
+                # Only the first n tokens are patches; anything appended after them is dropped.
+                taps.extend([x[:, :n]] * self.config.taps.count(i))
+        maps = []
+        for k, (tok, norm) in enumerate(zip(taps, self.tap_norms)):
+            spatial = norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)  # (B, C, gh, gw)
+            maps.append(self.project[k](self.reassemble[k](spatial)))
+        sizes = [m.shape[-2:] for m in maps] + [(2 * maps[0].shape[-2], 2 * maps[0].shape[-1])]
+        y = self.fusion[3](maps[3], None, sizes[2])
+        for k in (2, 1, 0):
+            y = self.fusion[k](y, maps[k], sizes[k - 1] if k > 0 else sizes[4])
+        y = self.head(y)  # (B, 1, 4 * stride-2 size)
+        y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
+        return F.softplus(y[:, 0])
+
+
+def default_weights_path() -> Path:
+    """Where the package keeps the sandbox weights: ``tokenadapt/synthetic/weights/sandbox.safetensors``."""
+    return Path(__file__).resolve().parent / "weights" / "sandbox.safetensors"
+
+
+def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` to a safetensors file atomically, config JSON in the metadata.
+
+    Args:
+        model: the model to save.
+        path: destination; written to a temporary file beside it, then moved into place.
+        extra: JSON-serialisable facts to record beside the config (training recipe, metrics).
+    """
+    from safetensors.torch import save_file
+
+    import tokenadapt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "config": json.dumps(model.config.to_dict()),
+        "format": "tokenadapt.sandbox",
+        "tokenadapt_version": tokenadapt.__version__,
+        "extra": json.dumps(extra or {}),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    save_file(state, str(tmp), metadata=meta)
+    tmp.replace(path)
+    return path
+
+
+def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDepthModel:
+    """The trained sandbox model in eval mode, from ``path`` or the shipped weights.
+
+    Args:
+        path: a file written by ``save_sandbox_model``; ``None`` means ``default_weights_path()``.
+        device: where to put the model.
+
+    Raises:
+        FileNotFoundError: if there is no weights file; the message says how to make one.
+    """
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    path = Path(path) if path is not None else default_weights_path()
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
+            "(CPU, about 25 minutes) or pass the path of a trained file"
+        )
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    if meta.get("format") != "tokenadapt.sandbox" or "config" not in meta:
+        raise ValueError(f"{path} is not a tokenadapt sandbox model (metadata {sorted(meta)}); expected 'format' and 'config'")
+    model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(meta["config"])))
+    model.load_state_dict(load_file(str(path)))
+    return model.to(device).eval()

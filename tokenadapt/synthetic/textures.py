@@ -1,0 +1,236 @@
+"""The texture bank: tileable RGB textures of fixed world size, with a mip pyramid.
+
+Every texture covers a fixed square of world space (``TEXTURES[name]`` metres per tile), the
+same in every scene. That is deliberate: a brick or a floor tile then has one physical size, so
+how many of them fit in a pixel tells a monocular model how far away the surface is, and a
+fisheye lens bends and compresses that cue in a way a model trained on pinhole images has not
+seen. Random per-surface texture scale would erase the cue (the issue measured a model that then
+learned only the image-independent prior).
+
+Textures come from two sources: procedural patterns (tiles, bricks, planks, facades with windows,
+road markings) and the photos bundled in scikit-image's wheel (no download). The bank is built
+once per process and cached.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["TEXTURES", "TextureBank", "sample_textures", "texture_bank"]
+
+TEXTURE_SIZE = 128
+"""Texels per tile side; every texture in the bank has this resolution."""
+
+MIP_LEVELS = 6
+"""Pyramid levels: level ``l`` is the tile box-filtered over ``2**l`` texels."""
+
+# name -> world size of one tile in metres. Sizes are physical: 0.25 m floor tiles, 0.25 x 0.0625 m
+# bricks, 0.2 m planks, 3 m facade storeys with 1.2 x 1.6 m windows, 10 m dashed road lines.
+TEXTURES: dict[str, float] = {
+    "tiles": 1.0,
+    "planks": 1.6,
+    "bricks": 1.0,
+    "brick_photo": 1.2,
+    "wallpaper": 0.8,
+    "checker": 0.4,
+    "facade": 6.0,
+    "facade_glass": 4.0,
+    "road": 10.0,
+    "gravel": 1.0,
+    "grass": 1.5,
+    "coffee": 1.0,
+    "chelsea": 1.0,
+    "astronaut": 1.0,
+    "stripes": 0.4,
+}
+
+
+@dataclass(frozen=True)
+class TextureBank:
+    """All textures as one flat texel table, ready for vectorised trilinear lookups.
+
+    Attributes:
+        texels: ``(T * texels_per_texture, 3)`` float32 RGB in [0, 1]. Texture ``t``'s level ``l``
+            has side ``S >> l`` and starts at ``t * texels_per_texture + level_start[l]``; rows
+            are stored one after another. Native-resolution levels keep the table small (about
+            1.3 MB), which keeps the random lookups in cache.
+        level_start: ``(MIP_LEVELS,)`` long offsets of each level within a texture.
+        world_size: ``(T,)`` metres covered by one tile of each texture.
+        names: texture names, in bank order (index = texture id).
+    """
+
+    texels: torch.Tensor
+    level_start: torch.Tensor
+    world_size: torch.Tensor
+    names: tuple[str, ...]
+
+    def index(self, name: str) -> int:
+        """Texture id of ``name``; raises ``ValueError`` for an unknown name."""
+        if name not in self.names:
+            raise ValueError(f"unknown texture {name!r}; expected one of {sorted(self.names)}")
+        return self.names.index(name)
+
+
+def _noise(gen: torch.Generator, size: int, cells: int) -> torch.Tensor:
+    """Tileable value noise ``(size, size)`` in [0, 1] with ``cells`` lattice cells per side."""
+    lattice = torch.rand(1, 1, cells, cells, generator=gen)
+    lattice = torch.cat([lattice, lattice[..., :1]], dim=-1)  # wrap so the tile is seamless
+    lattice = torch.cat([lattice, lattice[..., :1, :]], dim=-2)
+    up = F.interpolate(lattice, size=(size + size // cells,) * 2, mode="bicubic", align_corners=True)
+    return up[0, 0, :size, :size].clamp(0, 1)
+
+
+def _fbm(gen: torch.Generator, size: int) -> torch.Tensor:
+    """Tileable fractal noise ``(size, size)`` in [0, 1], four octaves."""
+    out = sum(_noise(gen, size, 2**k) * 0.5**k for k in range(2, 6))
+    return (out - out.min()) / (out.max() - out.min() + 1e-8)
+
+
+def _grid_lines(size: int, cells: int, width: float) -> torch.Tensor:
+    """``(size, size)`` mask in {0, 1}: 1 on the lines of a ``cells`` x ``cells`` grid."""
+    coord = (torch.arange(size) + 0.5) / size * cells
+    line = ((coord - coord.floor()) < width).float()
+    return torch.maximum(line[:, None], line[None, :])
+
+
+def _photo(name: str, size: int) -> torch.Tensor:
+    """A scikit-image bundled photo, centre-cropped to a square, as ``(3, size, size)``."""
+    try:
+        import skimage.data
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "tokenadapt.synthetic needs scikit-image for its photo textures; "
+            "install it with `pip install tokenadapt[synthetic]`"
+        ) from exc
+    image = torch.from_numpy(getattr(skimage.data, name)()).float() / 255.0
+    if image.ndim == 2:
+        image = image[None].expand(3, -1, -1)
+    else:
+        image = image[..., :3].permute(2, 0, 1)
+    side = min(image.shape[1:])
+    top, left = (image.shape[1] - side) // 2, (image.shape[2] - side) // 2
+    image = image[:, top : top + side, left : left + side]
+    return F.interpolate(image[None], size=(size, size), mode="area")[0]
+
+
+def _procedural(name: str, gen: torch.Generator, s: int) -> torch.Tensor:
+    """One procedural texture ``(3, s, s)``; colour is mostly left to the per-surface tint."""
+
+    def grey(value: float) -> torch.Tensor:
+        return torch.full((3, s, s), value)
+
+    rows = torch.arange(s)[:, None].expand(s, s)
+    cols = torch.arange(s)[None, :].expand(s, s)
+    if name == "tiles":  # 4 x 4 tiles of 0.25 m with dark grout and a little per-tile variation
+        base = 0.75 + 0.2 * torch.rand(4, 4, generator=gen).repeat_interleave(s // 4, 0).repeat_interleave(s // 4, 1)
+        return grey(1.0) * (base * (1 - 0.7 * _grid_lines(s, 4, 0.06)))[None]
+    if name == "planks":  # 8 planks of 0.2 m along v, grain noise, staggered butt joints
+        plank = rows // (s // 8)
+        grain = _noise(gen, s, 32)[:, :1].expand(s, s) * 0.3 + _fbm(gen, s) * 0.2
+        joint = ((cols + plank * 37) % s) < 2
+        shade = 0.6 + 0.3 * torch.rand(8, generator=gen)[plank]
+        value = shade * (0.8 + grain) * (1 - 0.6 * (((rows % (s // 8)) < 2) | joint).float())
+        return torch.stack([value, value * 0.75, value * 0.5]).clamp(0, 1)
+    if name == "bricks":  # 4 bricks of 0.25 m per row, 16 rows of 0.0625 m, running bond
+        brick_row = rows // (s // 16)
+        shifted = (cols + (brick_row % 2) * (s // 8)) % s
+        mortar = ((rows % (s // 16)) < 1) | ((shifted % (s // 4)) < 2)
+        shade = 0.7 + 0.3 * torch.rand(16, 4, generator=gen)[brick_row, shifted // (s // 4)]
+        value = shade * (0.85 + 0.15 * _fbm(gen, s))
+        return torch.where(mortar[None], torch.full((3, s, s), 0.85), torch.stack([value, value * 0.45, value * 0.35]))
+    if name == "wallpaper":  # diamond lattice, 4 per tile (0.2 m)
+        u, v = (cols + 0.5) / s * 4, (rows + 0.5) / s * 4
+        d = ((u - u.floor() - 0.5).abs() + (v - v.floor() - 0.5).abs()) < 0.3
+        return grey(0.9) * (0.65 + 0.35 * d.float())[None]
+    if name == "checker":  # 0.1 m checker for crates and boxes
+        return grey(1.0) * (0.35 + 0.6 * ((rows // (s // 4) + cols // (s // 4)) % 2).float())[None]
+    if name in ("facade", "facade_glass"):  # storeys of 3 m, windows 1.2 m wide x 1.6 m high
+        cells = 2 if name == "facade" else 1
+        per = s // cells
+        u, v = (cols % per) / per, (rows % per) / per
+        frac_w, frac_h = (1.2, 1.6) if name == "facade" else (3.2, 2.4)
+        size = TEXTURES[name] / cells
+        window = ((u - 0.5).abs() < frac_w / size / 2) & ((v - 0.45).abs() < frac_h / size / 2)
+        wall = 0.7 + 0.2 * _fbm(gen, s)
+        glass = 0.15 + 0.25 * v
+        return torch.where(window[None], torch.stack([glass, glass * 1.1, glass * 1.3]).clamp(0, 1), wall[None].expand(3, s, s))
+    if name == "road":  # asphalt with a 0.15 m line, dashed 3 m on / 7 m off along v
+        value = 0.25 + 0.1 * _fbm(gen, s)
+        line = ((cols - s // 2).abs() < max(1, round(0.075 / TEXTURES[name] * s))) & (rows < 0.3 * s)
+        return torch.where(line[None], torch.full((3, s, s), 0.9), value[None].expand(3, s, s))
+    if name == "stripes":  # 0.1 m bands, for poles
+        return grey(1.0) * (0.3 + 0.65 * ((rows // (s // 4)) % 2).float())[None]
+    raise ValueError(f"no procedural recipe for texture {name!r}")
+
+
+_PHOTOS = {"brick_photo": "brick", "gravel": "gravel", "grass": "grass", "coffee": "coffee",
+           "chelsea": "chelsea", "astronaut": "astronaut"}
+
+
+def _mip_pyramid(tile: torch.Tensor, levels: int) -> torch.Tensor:
+    """Levels ``0 .. levels-1`` of ``tile (3, S, S)`` box-filtered by ``2**l``, flattened to ``(n, 3)``."""
+    return torch.cat([F.avg_pool2d(tile[None], 2**lev)[0].flatten(1).T for lev in range(levels)])
+
+
+@functools.lru_cache(maxsize=1)
+def texture_bank() -> TextureBank:
+    """The process-wide texture bank (built on first call, deterministic, about 20 MB).
+
+    >>> bank = texture_bank()
+    >>> bank.texels.shape[1], len(bank.names) == len(TEXTURES)
+    (3, True)
+    """
+    gen = torch.Generator().manual_seed(1234)
+    s = TEXTURE_SIZE
+    pyramids = []
+    for name in TEXTURES:
+        tile = _photo(_PHOTOS[name], s) if name in _PHOTOS else _procedural(name, gen, s)
+        pyramids.append(_mip_pyramid(tile.clamp(0, 1).float(), MIP_LEVELS))
+    sides = torch.tensor([s >> lev for lev in range(MIP_LEVELS)])
+    level_start = torch.cumsum(sides**2, 0) - sides**2
+    world = torch.tensor(list(TEXTURES.values()), dtype=torch.float32)
+    return TextureBank(texels=torch.cat(pyramids).contiguous(), level_start=level_start, world_size=world, names=tuple(TEXTURES))
+
+
+def sample_textures(
+    bank: TextureBank, texture: torch.Tensor, uv: torch.Tensor, footprint: torch.Tensor
+) -> torch.Tensor:
+    """Trilinear (bilinear within and linear across mip levels) lookup for many points.
+
+    Args:
+        bank: the texture bank.
+        texture: ``(M,)`` long texture ids.
+        uv: ``(M, 2)`` surface coordinates in metres (u along columns, v along rows).
+        footprint: ``(M,)`` world size in metres that one pixel covers on the surface; picks
+            the mip level so that distant textures are filtered rather than aliased.
+
+    Returns:
+        ``(M, 3)`` RGB in [0, 1].
+    """
+    s, levels = TEXTURE_SIZE, MIP_LEVELS
+    per_texture = int(bank.texels.shape[0]) // len(bank.names)
+    texel0 = bank.world_size[texture] / s  # (M,) metres per texel at level 0
+    level = torch.log2((footprint / texel0).clamp_min(1.0)).clamp(max=levels - 1)
+    lev0 = level.floor().long().clamp(max=levels - 2)
+    w_hi = (level - lev0).unsqueeze(-1)  # (M, 1) weight of the coarser level
+    out = torch.zeros(uv.shape[0], 3)
+    for lev, w_lev in ((lev0, 1 - w_hi), (lev0 + 1, w_hi)):
+        side = s >> lev  # (M,) texels per tile side at this level
+        start = texture * per_texture + bank.level_start[lev]
+        st = uv * (side / bank.world_size[texture]).unsqueeze(-1) - 0.5  # (M, 2) texel coordinates
+        base = st.floor()
+        fc, fr = (st - base).unbind(-1)
+        fc, fr = fc.unsqueeze(-1), fr.unsqueeze(-1)
+        col0, row0 = base[:, 0].long() % side, base[:, 1].long() % side
+        col1, row1 = (col0 + 1) % side, (row0 + 1) % side
+        top, bottom = start + row0 * side, start + row1 * side
+        tex = bank.texels
+        value = (tex[top + col0] * (1 - fc) + tex[top + col1] * fc) * (1 - fr)
+        value += (tex[bottom + col0] * (1 - fc) + tex[bottom + col1] * fc) * fr
+        out += value * w_lev
+    return out
+

@@ -1,0 +1,157 @@
+"""Training the sandbox model: pinhole renders only, MiDaS scale-and-shift-invariant loss.
+
+The recipe renders a fixed training set once (rendering every step would cost more than the
+model), then runs AdamW with warm-up and cosine decay on random, horizontally flipped
+batches. Everything is seeded, so the same config reproduces the same weights on the same
+machine and library versions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+import torch.nn.functional as F
+
+from tokenadapt.synthetic.metrics import align_scale_shift, evaluate_disparity
+from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel
+
+__all__ = ["TrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training recipe; ``to_dict`` is recorded in the weights file's metadata."""
+
+    seed: int = 0
+    image_size: int = 96
+    train_images: int = 8000  # rendered once, half rooms, half streets
+    val_images: int = 128  # held-out pinhole renders scored during training
+    fov_deg: tuple[float, float] = (50.0, 80.0)  # pinhole horizontal FOV range
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 4e-4
+    weight_decay: float = 0.05
+    warmup: int = 150
+    grad_weight: float = 0.5  # weight of the multi-scale gradient-matching term
+    log_every: int = 100
+    model: SandboxConfig = SandboxConfig()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _normalized_disparity(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``1 / depth`` on ``mask`` (0 elsewhere), divided per image by its masked mean."""
+    disp = torch.where(mask, 1.0 / depth.clamp_min(1e-3), torch.zeros_like(depth))
+    mean = disp.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
+    return disp / mean.clamp_min(1e-6)[:, None, None]
+
+
+def ssi_loss(pred: torch.Tensor, gt_disp: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """MiDaS scale-and-shift-invariant MSE in disparity space.
+
+    Args:
+        pred: ``(B, H, W)`` predicted disparity.
+        gt_disp: ``(B, H, W)`` ground-truth disparity (any per-image scale).
+        mask: ``(B, H, W)`` bool pixels with ground truth.
+
+    Returns:
+        ``(loss, aligned)``: the scalar loss and the aligned prediction ``(B, H, W)``.
+    """
+    aligned = align_scale_shift(pred, gt_disp, mask)
+    m = mask.float()
+    err = ((aligned - gt_disp) ** 2 * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1)
+    return err.mean(), aligned
+
+
+def gradient_matching_loss(aligned: torch.Tensor, gt_disp: torch.Tensor, mask: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """MiDaS multi-scale gradient matching on the aligned residual ``(B, H, W)``; a scalar."""
+    total = aligned.new_zeros(())
+    res, m = aligned - gt_disp, mask.float()
+    for _ in range(scales):
+        dx = (res[:, :, 1:] - res[:, :, :-1]).abs() * m[:, :, 1:] * m[:, :, :-1]
+        dy = (res[:, 1:] - res[:, :-1]).abs() * m[:, 1:] * m[:, :-1]
+        total = total + (dx.sum() + dy.sum()) / m.sum().clamp_min(1)
+        res = F.avg_pool2d((res * m)[:, None], 2)[:, 0]
+        cnt = F.avg_pool2d(m[:, None], 2)[:, 0]
+        res, m = res / cnt.clamp_min(1e-6), (cnt > 0.99).float()
+    return total / scales
+
+
+def _render_set(cfg: TrainConfig, n: int, seed: int, progress: bool) -> dict[str, torch.Tensor]:
+    from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
+
+    camera = random_pinhole(cfg.image_size, cfg.image_size, cfg.fov_deg)
+    return SyntheticDepthDataset("mixed", camera, n, seed=seed).stack(progress=progress)
+
+
+def train_sandbox(cfg: TrainConfig = TrainConfig(), log: Callable[[str], None] = print, progress: bool = True) -> tuple[SandboxDepthModel, dict[str, Any]]:
+    """Train a sandbox model from scratch with recipe ``cfg``.
+
+    Returns:
+        ``(model, summary)``: the model in eval mode and a JSON-serialisable summary (final loss,
+        held-out AbsRel / delta1, wall time) for the weights metadata.
+    """
+    torch.manual_seed(cfg.seed)
+    t0 = time.time()
+    train = _render_set(cfg, cfg.train_images, seed=1000 + cfg.seed, progress=progress)
+    val = _render_set(cfg, cfg.val_images, seed=2000 + cfg.seed, progress=False)
+    log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images in {time.time() - t0:.0f} s")
+
+    model = SandboxDepthModel(cfg.model)
+    log(f"model: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos_embed" not in n]
+    rest = [p for n, p in model.named_parameters() if p.ndim < 2 or "pos_embed" in n]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}], lr=cfg.lr)
+
+    def lr_at(step: int) -> float:
+        if step < cfg.warmup:
+            return cfg.lr * (step + 1) / cfg.warmup
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)))
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    n = train["image"].shape[0]
+    running, t_train = 0.0, time.time()
+    model.train()
+    for step in range(cfg.steps):
+        idx = torch.randint(n, (cfg.batch_size,), generator=gen)
+        images = train["image"][idx].float() / 255
+        depth, mask = train["depth"][idx], train["valid"][idx]
+        flip = torch.rand(cfg.batch_size, generator=gen) < 0.5
+        images = torch.where(flip[:, None, None, None], images.flip(-1), images)
+        depth = torch.where(flip[:, None, None], depth.flip(-1), depth)
+        mask = torch.where(flip[:, None, None], mask.flip(-1), mask)
+        gt = _normalized_disparity(depth, mask)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step)
+        pred = model(images)
+        loss, aligned = ssi_loss(pred, gt, mask)
+        loss = loss + cfg.grad_weight * gradient_matching_loss(aligned, gt, mask)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        running = loss.item() if step == 0 else 0.98 * running + 0.02 * loss.item()
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            scores = evaluate(model, val)
+            model.train()
+            log(f"step {step + 1}/{cfg.steps} loss {running:.4f} val AbsRel {scores['abs_rel']:.3f} "
+                f"d1 {scores['delta1']:.3f} ({time.time() - t_train:.0f} s)")
+    model.eval()
+    scores = evaluate(model, val)
+    summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
+               "train_seconds": time.time() - t0, "recipe": cfg.to_dict()}
+    return model, summary
+
+
+@torch.no_grad()
+def evaluate(model: SandboxDepthModel, data: dict[str, torch.Tensor], batch_size: int = 32) -> dict[str, float]:
+    """AbsRel / delta1 of ``model`` on stacked renders (``SyntheticDepthDataset.stack`` output)."""
+    model.eval()
+    preds = [model(data["image"][i : i + batch_size].float() / 255) for i in range(0, data["image"].shape[0], batch_size)]
+    return evaluate_disparity(torch.cat(preds), data["depth"], data["valid"])
