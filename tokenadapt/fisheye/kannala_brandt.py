@@ -41,6 +41,7 @@ from tokenadapt.fisheye._checks import Scalar, as_param
 from tokenadapt.fisheye.camera import Camera
 
 _NEWTON_MAX_ITER = 60
+_TABLE_SIZE = 1024
 
 
 def turning_angle(k1: Scalar, k2: Scalar, k3: Scalar, k4: Scalar) -> torch.Tensor:
@@ -222,11 +223,15 @@ class KannalaBrandt(Camera):
 
     def _solve(self, rho: torch.Tensor, inside: torch.Tensor, max_theta: torch.Tensor,
                p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Solve ``theta * ratio(theta) = rho`` on ``[0, max_theta]`` by Newton steps kept in a bracket."""
+        """Solve ``theta * ratio(theta) = rho`` on ``[0, max_theta]`` by Newton steps kept in a bracket.
+
+        The first guess interpolates a per-camera table of the polynomial, so 2-3 steps reach the
+        tolerance on a whole image (from ``theta = rho`` it takes ~7).
+        """
         with torch.no_grad():
             target = torch.minimum(rho, max_theta * self._poly(max_theta, p)[0])
+            theta = self._table_guess(target)
             lo, hi = torch.zeros_like(rho), max_theta.clone()
-            theta = torch.minimum(rho, max_theta)  # the equidistant guess
             tol = 8 * torch.finfo(rho.dtype).eps * (1 + rho)
             converged = torch.zeros_like(inside)
             for _ in range(_NEWTON_MAX_ITER):
@@ -241,3 +246,16 @@ class KannalaBrandt(Camera):
                 out = ~((step > lo) & (step < hi))  # also catches NaN from slope = 0
                 theta = torch.where(converged, theta, torch.where(out, (lo + hi) / 2, step))
         return theta, converged
+
+    def _table_guess(self, rho: torch.Tensor) -> torch.Tensor:
+        """Linear interpolation of the inverse from 1024 samples of ``theta_d`` on ``[0, max_theta]``."""
+        b = self.batch_shape
+        params = {n: t.to(rho.dtype)[..., None] for n, t in self._params.items()}  # (B?, 1)
+        thetas = torch.linspace(0, 1, _TABLE_SIZE, dtype=rho.dtype, device=rho.device) * params["max_theta"]
+        rhos = thetas * self._poly(thetas, params)[0]  # (B?, K), increasing
+        flat = rho.reshape(b + (-1,)).contiguous()
+        i = torch.searchsorted(rhos, flat).clamp(1, _TABLE_SIZE - 1)
+        r0, r1 = rhos.gather(-1, i - 1), rhos.gather(-1, i)
+        t0, t1 = thetas.expand_as(rhos).gather(-1, i - 1), thetas.expand_as(rhos).gather(-1, i)
+        w = ((flat - r0) / (r1 - r0)).clamp(0, 1)
+        return (t0 + w * (t1 - t0)).reshape(rho.shape)

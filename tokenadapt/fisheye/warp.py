@@ -111,7 +111,7 @@ class WarpGrid:
             both = self._sample(torch.cat([x * m, m], 1), grid, "bilinear")  # one pass for values and weights
             num, den = both[:, :c], both[:, c:]
             ok = den[:, 0] > 1e-4
-            out = num / torch.where(ok[:, None], den, torch.ones_like(den))
+            out = num / den.masked_fill(~ok[:, None], 1.0)
         else:
             if valid is not None:
                 x = torch.cat([x, valid[:, None].to(x.dtype)], 1)
@@ -122,8 +122,8 @@ class WarpGrid:
             else:
                 ok = torch.ones_like(geo_valid)
         ok = ok & geo_valid
-        out = torch.where(ok[:, None], out, torch.full_like(out, fill))
-        return out, ok
+        # In place on grid_sample's output (its backward does not need it): no extra full-size tensors.
+        return out.masked_fill_(~ok[:, None], fill), ok
 
     def _sample(self, x: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
         n, c, h, w = x.shape

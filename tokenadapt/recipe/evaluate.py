@@ -17,7 +17,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import torch
 from torch import nn
@@ -31,9 +31,10 @@ from tokenadapt.recipe.data import DatasetMeta, DepthDataset
 from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.predict import infer
 
-__all__ = ["EvalReport", "evaluate", "evaluate_adapter"]
+__all__ = ["EvalReport", "evaluate", "evaluate_adapter", "zdepth_ground_truth"]
 
 DEFAULT_DEPTH_CAP = 80.0
+Predictor = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # images -> (native, covered)
 DepthSpace = Literal["zdepth", "native"]
 BASELINES = ("rectify",)
 
@@ -83,15 +84,16 @@ def _stack(items: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def zdepth_ground_truth(depth: torch.Tensor, meta: DatasetMeta) -> tuple[torch.Tensor, torch.Tensor]:
+def zdepth_ground_truth(depth: torch.Tensor, meta: DatasetMeta, camera: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Ground truth as z-depth ``(B, H, W)``, and where it is defined (``(B, H, W)`` bool).
 
     Ray distance ``r`` becomes ``z = r * cos(theta)`` with the camera's pixel rays; pixels whose ray
-    points sideways or backwards (beyond 90 degrees off the axis) have no z-depth.
+    points sideways or backwards (beyond 90 degrees off the axis) have no z-depth. ``camera``
+    (a ``tokenadapt.fisheye`` camera) saves rebuilding it from ``meta.camera`` on every call.
     """
     if meta.depth_kind == "zdepth":
         return depth, torch.ones_like(depth, dtype=torch.bool)
-    if meta.camera is None:
+    if camera is None and meta.camera is None:
         raise ValueError(
             "the ground truth is ray distance (depth_kind='raydist') but dataset.json has no camera to turn "
             "it into z-depth; add \"camera\": {...} to dataset.json, or evaluate with depth_space='native'"
@@ -99,7 +101,8 @@ def zdepth_ground_truth(depth: torch.Tensor, meta: DatasetMeta) -> tuple[torch.T
     from tokenadapt.fisheye import raydist_to_zdepth
     from tokenadapt.recipe.data import camera_from_dict
 
-    camera = camera_from_dict(meta.camera, height=depth.shape[-2], width=depth.shape[-1])
+    if camera is None:
+        camera = camera_from_dict(meta.camera, height=depth.shape[-2], width=depth.shape[-1])
     zdepth, has_z = raydist_to_zdepth(depth, camera)  # negative behind the camera
     return zdepth.clamp_min(0), has_z & (zdepth > 0)
 
@@ -117,7 +120,7 @@ def evaluate_adapter(
     size: tuple[int, int] | None = None,
     batch_size: int = 1,
     keep: int = 0,
-    predictor: Any = None,
+    predictor: Predictor | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, torch.Tensor]]]:
     """Score the model as it is now (no token handling) on every item of ``dataset``.
 
@@ -152,13 +155,18 @@ def evaluate_adapter(
         raise ValueError(f"batch_size={batch_size!r}; expected a positive int")
     rows: list[dict[str, Any]] = []
     kept: dict[str, dict[str, torch.Tensor]] = {}
+    camera = None  # built from meta.camera once, at the first batch that needs it
     with torch.no_grad():
         for batch in _batches(dataset, batch_size):
             images = batch["image"].to(adapter.device)
             gt = batch["depth"].to(adapter.device).float()
             defined = torch.ones_like(gt, dtype=torch.bool)
-            if depth_space == "zdepth":
-                gt, defined = zdepth_ground_truth(gt, meta)
+            if depth_space == "zdepth" and meta.depth_kind == "raydist":
+                if camera is None and meta.camera is not None:
+                    from tokenadapt.recipe.data import camera_from_dict
+
+                    camera = camera_from_dict(meta.camera, height=gt.shape[-2], width=gt.shape[-1])
+                gt, defined = zdepth_ground_truth(gt, meta, camera)
             if predictor is None:
                 native, covered = infer(adapter, images, size=size), None
             else:

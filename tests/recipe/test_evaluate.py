@@ -1,0 +1,124 @@
+"""The evaluation harness: exact scores for an oracle model, ray distance, token files, report files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from recipe_helpers import oracle_adapter, write_dataset
+
+import tokenadapt as ta
+from tokenadapt.recipe import DepthDataset, evaluate, evaluate_adapter
+
+PERFECT = {"abs_rel": 0.0, "rmse": 0.0, "delta1": 1.0, "delta2": 1.0, "delta3": 1.0}
+
+
+@pytest.mark.parametrize(
+    ("kind", "alignment"),
+    [("disparity", None), ("disparity", "median"), ("depth", None), ("depth", "scale_shift")],
+)
+def test_oracle_scores_perfectly(tmp_path, kind: str, alignment: str | None) -> None:
+    write_dataset(tmp_path, n=3)
+    report = evaluate(oracle_adapter(kind), tmp_path, alignment=alignment, depth_cap=100)
+    mean = report.variants["base"]["mean"]
+    assert {k: mean[k] for k in PERFECT} == pytest.approx(PERFECT, abs=1e-5)
+    assert mean["images"] == 3 and len(report.variants["base"]["images"]) == 3
+
+
+def _pinhole_raydist(z: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    v, u = np.mgrid[: z.shape[0], : z.shape[1]]
+    return z * np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+
+
+def test_ray_distance_ground_truth_is_scored_as_zdepth(tmp_path) -> None:
+    camera = {"model": "pinhole", "fx": 20.0, "fy": 18.0, "cx": 20.5, "cy": 13.5, "width": 42, "height": 28}
+    intrinsics = (20.0, 18.0, 20.5, 13.5)
+    write_dataset(tmp_path, meta={"depth_kind": "raydist", "camera": camera},
+                  transform=lambda z: _pinhole_raydist(z, *intrinsics).astype(np.float32))
+    oracle = oracle_adapter("depth")  # predicts z-depth exactly
+    zspace = evaluate(oracle, tmp_path, depth_cap=100).variants["base"]["mean"]
+    assert {k: zspace[k] for k in PERFECT} == pytest.approx(PERFECT, abs=1e-5)
+    native = evaluate(oracle, tmp_path, depth_cap=100, depth_space="native").variants["base"]["mean"]
+    assert native["abs_rel"] > 0.05  # z-depth against ray distance is off towards the corners
+
+
+def test_ray_distance_without_camera_is_an_error(tmp_path) -> None:
+    write_dataset(tmp_path, n=1, meta={"depth_kind": "raydist"})
+    with pytest.raises(ValueError, match="no camera.*depth_space='native'"):
+        evaluate(oracle_adapter(), tmp_path)
+
+
+def test_report_files_and_token_variants(adapter, tmp_path) -> None:
+    write_dataset(tmp_path / "data", n=2)
+    tokens = ta.add_calibration_tokens(adapter.model, m=2, blocks=adapter.blocks, init_std=1.0)
+    tokens.save(tmp_path / "cam_a.safetensors")
+    tokens.remove()
+    out = tmp_path / "out"
+    report = evaluate(adapter, tmp_path / "data", tokens=[tmp_path / "cam_a.safetensors"], out_dir=out,
+                      num_figures=1)
+    assert list(report.variants) == ["base", "+tokens:cam_a"]
+    assert report.variants["base"]["mean"]["rmse"] != report.variants["+tokens:cam_a"]["mean"]["rmse"]
+    assert ta.get_calibration_tokens(adapter.model) is None  # the model is left as it came
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["variants"]["base"]["mean"]["rmse"] == pytest.approx(report.variants["base"]["mean"]["rmse"])
+    assert saved["settings"]["alignment"] == "scale_shift"
+    table = (out / "metrics.md").read_text().splitlines()
+    assert len(table) == 4 and table[2].startswith("| base |") and table[3].startswith("| +tokens:cam_a |")
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["000.png"]
+
+
+def test_attached_tokens_are_scored_with_and_without(adapter, tmp_path) -> None:
+    write_dataset(tmp_path, n=1)
+    ta.add_calibration_tokens(adapter.model, m=2, blocks=adapter.blocks, init_std=1.0)
+    report = evaluate(adapter, tmp_path)
+    assert list(report.variants) == ["base", "+tokens"]
+    with pytest.raises(ValueError, match="already carries calibration tokens"):
+        torch.save({}, tmp_path / "t.safetensors")
+        evaluate(adapter, tmp_path, tokens=tmp_path / "t.safetensors")
+
+
+def test_evaluate_argument_errors(tmp_path) -> None:
+    write_dataset(tmp_path, n=1)
+    with pytest.raises(FileNotFoundError, match="token file .*missing.safetensors"):
+        evaluate(oracle_adapter(), tmp_path, tokens=tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match=r"baselines=\['undistort'\]"):
+        evaluate(oracle_adapter(), tmp_path, baselines=["undistort"])
+    with pytest.raises(ValueError, match="rectify baseline needs the dataset's camera"):
+        evaluate(oracle_adapter(), tmp_path, baselines=["rectify"])
+    with pytest.raises(ValueError, match="batch_size=0"):
+        evaluate_adapter(oracle_adapter(), DepthDataset(tmp_path), batch_size=0)
+
+
+def test_batches_give_the_same_scores(adapter, tmp_path) -> None:
+    write_dataset(tmp_path, n=3)
+    one, _ = evaluate_adapter(adapter, DepthDataset(tmp_path), batch_size=1)
+    three, _ = evaluate_adapter(adapter, DepthDataset(tmp_path), batch_size=3)
+    for a, b in zip(one, three):
+        assert a["rmse"] == pytest.approx(b["rmse"], rel=1e-4)
+
+
+def test_rectify_baseline_reports_the_uncovered_share(tmp_path) -> None:
+    height, width, fov = 28, 42, 120.0
+    f = (width / 2) / (math.pi / 2)  # equidistant fisheye spanning 180 degrees across the width
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    camera = {"model": "kannala_brandt", "fx": f, "fy": f, "cx": cx, "cy": cy,
+              "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0, "width": width, "height": height}
+    write_dataset(tmp_path, n=1, meta={"camera": camera})
+    report = evaluate(oracle_adapter(), tmp_path, baselines=["rectify"], depth_cap=100)
+    uncovered = report.variants["rectify"]["mean"]["uncovered"]
+    # Independently: a fisheye pixel is covered when its ray lands inside the 120-degree pinhole view.
+    v, u = np.mgrid[:height, :width]
+    r = np.hypot(u - cx, v - cy)
+    theta = r / f
+    x, y = np.sin(theta) * (u - cx) / np.maximum(r, 1e-9), np.sin(theta) * (v - cy) / np.maximum(r, 1e-9)
+    z = np.cos(theta)
+    fp = (width / 2) / math.tan(math.radians(fov / 2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pu, pv = fp * x / z + cx, fp * y / z + cy
+    inside = (z > 0) & (pu >= -0.5) & (pu <= width - 0.5) & (pv >= -0.5) & (pv <= height - 0.5)
+    assert uncovered == pytest.approx(1 - inside.mean(), abs=0.06)
+    assert 0.1 < uncovered < 0.9
+    assert "uncovered" in report.to_markdown()
