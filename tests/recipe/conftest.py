@@ -1,9 +1,15 @@
 """Fixtures of the recipe tests (builders live in recipe_helpers.py)."""
 
-import pytest
-from recipe_helpers import tiny_depth_anything
+import sys
+from pathlib import Path
 
-from tokenadapt.models import DepthAdapter
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))  # the test helpers beside this file
+
+from recipe_helpers import tiny_depth_anything  # noqa: E402
+
+from tokenadapt.models import DepthAdapter  # noqa: E402
 
 
 @pytest.fixture
