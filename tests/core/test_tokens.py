@@ -320,3 +320,12 @@ def test_deepcopy_of_patched_model_is_independent():
     assert ta.get_calibration_tokens(model) is tokens
     with torch.no_grad():
         assert not torch.equal(clone(images), model(images))
+
+
+def test_core_import_pulls_in_no_task_or_model_library():
+    import subprocess
+    import sys
+
+    code = "import sys, tokenadapt; print(sorted(m for m in ('timm', 'transformers', 'tokenadapt.fisheye', 'tokenadapt.recipe') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"
