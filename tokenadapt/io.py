@@ -19,11 +19,8 @@ fails with `TokenFileError` and never executes code (there is no pickle here).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import struct
-import tempfile
 from collections.abc import Sequence
 from os import PathLike
 from pathlib import Path
@@ -35,6 +32,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 from . import __version__
+from ._atomic import atomic_write
 from .config import TokenSetConfig
 from .tokens import CalibrationTokens, attach, get_calibration_tokens
 
@@ -87,7 +85,7 @@ def save_tokens(
         "user": user,
     }
     data = st_save(tensors, metadata={"format": FORMAT, "tokenadapt": json.dumps(header, sort_keys=True)})
-    _atomic_write(path, data)
+    atomic_write(path, lambda handle: handle.write(data))
     return len(data)
 
 
@@ -106,20 +104,6 @@ def _check_user_metadata(metadata: dict[str, Any] | None) -> dict[str, Any]:
             "token file. Keep large records (logs, configs) in a separate file and store its name"
         )
     return metadata
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
 
 
 def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:

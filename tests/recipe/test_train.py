@@ -196,3 +196,34 @@ def test_two_process_ddp_keeps_tokens_identical(tmp_path):
     assert torch.equal(saved, rank0)
     assert json.loads((tmp_path / "train_config.json").read_text())["batch_size"] == 2
     assert ta.read_metadata(tmp_path / "tokens.safetensors")["world_size"] == 2
+
+
+class _InterruptAt(torch.utils.data.Dataset):
+    """Images; reading item `index` for the `hit`-th time sends this process a SIGINT (a Ctrl-C)."""
+
+    def __init__(self, images, index, hit):
+        self.images, self.index, self.hit, self.count = images, index, hit, 0
+
+    def __len__(self):
+        return len(self.images)
+
+    def __getitem__(self, i):
+        if i == self.index:
+            self.count += 1
+            if self.count == self.hit:
+                import signal
+
+                os.kill(os.getpid(), signal.SIGINT)
+        return self.images[i]
+
+
+def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
+    images = _images(8)
+    straight = train_tokens(tiny_depth_model(), _ImagesOnly(TensorDataset(images)), tmp_path / "a", _cfg(), progress=False)
+    interrupted = train_tokens(tiny_depth_model(), _InterruptAt(images, index=3, hit=2), tmp_path / "b", _cfg(), progress=False)
+    assert interrupted.interrupted and 0 < interrupted.steps < 6
+    resumed = train_tokens(tiny_depth_model(), _ImagesOnly(TensorDataset(images)), tmp_path / "b", _cfg(), resume=True, progress=False)
+    assert resumed.steps == 6
+    a = ta.read_token_file(straight.tokens_path)[1]["default"]
+    b = ta.read_token_file(resumed.tokens_path)[1]["default"]
+    assert torch.equal(a, b)

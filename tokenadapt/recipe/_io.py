@@ -4,36 +4,27 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import IO, Any, Callable
 
 import numpy as np
 
+from tokenadapt._atomic import atomic_write as _atomic_write
+
 __all__ = ["atomic_write", "save_json", "save_npy", "save_png"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
-    """Call ``write(file)`` on a temporary file in ``path``'s folder, then move it onto ``path``.
-
-    A crash mid-write leaves any previous file intact and no partial file behind.
+    """`tokenadapt._atomic.atomic_write`, creating the target's folder first.
 
     >>> import tempfile, pathlib
-    >>> target = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+    >>> target = pathlib.Path(tempfile.mkdtemp()) / "new" / "a.txt"
     >>> atomic_write(target, lambda f: f.write(b"ok")).read_bytes()
     b'ok'
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            write(file)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
+    return _atomic_write(target, write)
 
 
 def save_json(path: str | os.PathLike[str], data: Any) -> Path:
