@@ -7,7 +7,7 @@ from typing import Callable, Literal, Union
 import torch
 from torch.utils.data import Dataset
 
-from tokenadapt.synthetic.render import camera_rays, render
+from tokenadapt.synthetic.raycast import camera_rays, render
 from tokenadapt.synthetic.scenes import sample_scene
 
 __all__ = ["CameraSpec", "SyntheticDepthDataset", "random_pinhole"]
@@ -40,7 +40,7 @@ class SyntheticDepthDataset(Dataset):
     """``n`` renders of scene family ``family`` through ``camera``; item ``i`` depends only on ``(seed, i)``.
 
     Each item is a dict: ``image (3, H, W)`` float in [0, 1], ``depth (H, W)`` z-depth (0 where
-    not hit), ``raydist (H, W)``, ``valid (H, W)`` bool (see ``tokenadapt.synthetic.render``).
+    not hit), ``raydist (H, W)``, ``valid (H, W)`` bool (see ``tokenadapt.synthetic.raycast``).
 
     Args:
         family: ``"room"``, ``"street"``, or ``"mixed"`` (even items rooms, odd items streets).
@@ -86,7 +86,19 @@ class SyntheticDepthDataset(Dataset):
         return {"image": out.rgb, "depth": out.zdepth, "raydist": out.raydist, "valid": out.valid}
 
     def stack(self, progress: bool = False) -> dict[str, torch.Tensor]:
-        """Render every item once: ``image (n, 3, H, W)`` uint8 (to save memory), the rest ``(n, H, W)``."""
+        """Render every item once: ``image (n, 3, H, W)`` uint8 (to save memory), the rest ``(n, H, W)``.
+
+        Renders run on one thread: the renderer's tensors are small, and a second OpenMP thread
+        slows it down many times over when another process holds the other core.
+        """
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._stack(progress)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _stack(self, progress: bool) -> dict[str, torch.Tensor]:
         items = range(self.n)
         if progress:
             from tqdm import tqdm

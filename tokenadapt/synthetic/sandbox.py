@@ -30,7 +30,7 @@ __all__ = ["SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_s
 class SandboxConfig:
     """Architecture of the sandbox model (saved as JSON in the weights file's metadata)."""
 
-    img_size: int = 96  # side of the training images; position embeddings are stored for it
+    img_size: int = 64  # side of the training images; position embeddings are stored for it
     patch_size: int = 8
     embed_dim: int = 192
     depth: int = 8  # number of transformer blocks
@@ -184,6 +184,9 @@ def default_weights_path() -> Path:
 def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write ``model`` to a safetensors file atomically, config JSON in the metadata.
 
+    Floating-point tensors are stored as float16 (half the size, under the 15 MB the repository
+    allows); ``load_sandbox_model`` casts them back to float32.
+
     Args:
         model: the model to save.
         path: destination; written to a temporary file beside it, then moved into place.
@@ -202,8 +205,11 @@ def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[s
         "extra": json.dumps(extra or {}),
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    state = {
+        k: (v.half() if v.is_floating_point() else v).detach().contiguous().cpu() for k, v in model.state_dict().items()
+    }
     save_file(state, str(tmp), metadata=meta)
+    tmp.chmod(0o644)  # package data: readable by everyone, like the rest of the checkout
     tmp.replace(path)
     return path
 
@@ -225,12 +231,13 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
     if not path.is_file():
         raise FileNotFoundError(
             f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
-            "(CPU, about 25 minutes) or pass the path of a trained file"
+            "(36 minutes on one shared CPU core) or pass the path of a trained file"
         )
     with safe_open(str(path), framework="pt") as fh:
         meta = fh.metadata() or {}
     if meta.get("format") != "tokenadapt.sandbox" or "config" not in meta:
         raise ValueError(f"{path} is not a tokenadapt sandbox model (metadata {sorted(meta)}); expected 'format' and 'config'")
     model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(meta["config"])))
-    model.load_state_dict(load_file(str(path)))
+    state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
+    model.load_state_dict(state)
     return model.to(device).eval()

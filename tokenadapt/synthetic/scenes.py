@@ -17,7 +17,7 @@ depth cues a model can learn, and that a fisheye lens distorts.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -47,6 +47,7 @@ class Scene:
         light_dir: ``(3,)`` unit direction towards the (directional) light.
         ambient: fraction of light that reaches surfaces facing away from the light.
         family: which sampler made the scene.
+        sky: whether rays can escape (streets); escaped rays show the sky and are invalid.
     """
 
     origin: torch.Tensor
@@ -68,7 +69,7 @@ class Scene:
     light_dir: torch.Tensor
     ambient: float
     family: str = "custom"
-    sky: bool = field(default=False)
+    sky: bool = False
 
 
 def camera_pose(

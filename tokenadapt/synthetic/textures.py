@@ -51,20 +51,20 @@ TEXTURES: dict[str, float] = {
 
 @dataclass(frozen=True)
 class TextureBank:
-    """All textures as one flat texel table, ready for vectorised trilinear lookups.
+    """All textures and their mip levels packed in one atlas, for one ``grid_sample`` per lookup.
 
     Attributes:
-        texels: ``(T * texels_per_texture, 3)`` float32 RGB in [0, 1]. Texture ``t``'s level ``l``
-            has side ``S >> l`` and starts at ``t * texels_per_texture + level_start[l]``; rows
-            are stored one after another. Native-resolution levels keep the table small (about
-            1.3 MB), which keeps the random lookups in cache.
-        level_start: ``(MIP_LEVELS,)`` long offsets of each level within a texture.
+        atlas: ``(1, 3, T * (S + 2), W_atlas)`` float32 RGB in [0, 1]. Texture ``t`` fills rows
+            from ``t * (S + 2)``; its level ``l`` (side ``S >> l``) starts at column
+            ``level_x[l]``. Every tile has a one-texel border copied from its opposite edge, so
+            bilinear filtering wraps around like a repeating texture.
+        level_x: ``(MIP_LEVELS,)`` long column offsets of the levels.
         world_size: ``(T,)`` metres covered by one tile of each texture.
         names: texture names, in bank order (index = texture id).
     """
 
-    texels: torch.Tensor
-    level_start: torch.Tensor
+    atlas: torch.Tensor
+    level_x: torch.Tensor
     world_size: torch.Tensor
     names: tuple[str, ...]
 
@@ -171,29 +171,38 @@ _PHOTOS = {"brick_photo": "brick", "gravel": "gravel", "grass": "grass", "coffee
            "chelsea": "chelsea", "astronaut": "astronaut"}
 
 
-def _mip_pyramid(tile: torch.Tensor, levels: int) -> torch.Tensor:
-    """Levels ``0 .. levels-1`` of ``tile (3, S, S)`` box-filtered by ``2**l``, flattened to ``(n, 3)``."""
-    return torch.cat([F.avg_pool2d(tile[None], 2**lev)[0].flatten(1).T for lev in range(levels)])
+def _atlas_rows(tile: torch.Tensor, levels: int) -> torch.Tensor:
+    """One texture's atlas rows ``(3, S + 2, W_atlas)``: its levels side by side, wrap-padded."""
+    s = tile.shape[-1]
+    row = torch.zeros(3, s + 2, sum((s >> lev) + 2 for lev in range(levels)))
+    x = 0
+    for lev in range(levels):
+        small = F.avg_pool2d(tile[None], 2**lev)  # (1, 3, S >> l, S >> l): box-filtered level
+        padded = F.pad(small, (1, 1, 1, 1), mode="circular")[0]
+        row[:, : padded.shape[1], x : x + padded.shape[2]] = padded
+        x += padded.shape[2]
+    return row
 
 
 @functools.lru_cache(maxsize=1)
 def texture_bank() -> TextureBank:
-    """The process-wide texture bank (built on first call, deterministic, about 20 MB).
+    """The process-wide texture bank (built on first call, deterministic, about 6 MB).
 
     >>> bank = texture_bank()
-    >>> bank.texels.shape[1], len(bank.names) == len(TEXTURES)
-    (3, True)
+    >>> bank.atlas.shape[:2], len(bank.names) == len(TEXTURES)
+    (torch.Size([1, 3]), True)
     """
     gen = torch.Generator().manual_seed(1234)
     s = TEXTURE_SIZE
-    pyramids = []
+    rows = []
     for name in TEXTURES:
         tile = _photo(_PHOTOS[name], s) if name in _PHOTOS else _procedural(name, gen, s)
-        pyramids.append(_mip_pyramid(tile.clamp(0, 1).float(), MIP_LEVELS))
-    sides = torch.tensor([s >> lev for lev in range(MIP_LEVELS)])
-    level_start = torch.cumsum(sides**2, 0) - sides**2
+        rows.append(_atlas_rows(tile.clamp(0, 1).float(), MIP_LEVELS))
+    widths = torch.tensor([(s >> lev) + 2 for lev in range(MIP_LEVELS)])
+    level_x = torch.cumsum(widths, 0) - widths
     world = torch.tensor(list(TEXTURES.values()), dtype=torch.float32)
-    return TextureBank(texels=torch.cat(pyramids).contiguous(), level_start=level_start, world_size=world, names=tuple(TEXTURES))
+    atlas = torch.cat(rows, dim=1)[None].contiguous()
+    return TextureBank(atlas=atlas, level_x=level_x, world_size=world, names=tuple(TEXTURES))
 
 
 def sample_textures(
@@ -212,25 +221,20 @@ def sample_textures(
         ``(M, 3)`` RGB in [0, 1].
     """
     s, levels = TEXTURE_SIZE, MIP_LEVELS
-    per_texture = int(bank.texels.shape[0]) // len(bank.names)
-    texel0 = bank.world_size[texture] / s  # (M,) metres per texel at level 0
-    level = torch.log2((footprint / texel0).clamp_min(1.0)).clamp(max=levels - 1)
+    _, _, h_atlas, w_atlas = bank.atlas.shape
+    world = bank.world_size[texture]  # (M,)
+    level = torch.log2((footprint * s / world).clamp_min(1.0)).clamp(max=levels - 1)
     lev0 = level.floor().long().clamp(max=levels - 2)
     w_hi = (level - lev0).unsqueeze(-1)  # (M, 1) weight of the coarser level
-    out = torch.zeros(uv.shape[0], 3)
-    for lev, w_lev in ((lev0, 1 - w_hi), (lev0 + 1, w_hi)):
-        side = s >> lev  # (M,) texels per tile side at this level
-        start = texture * per_texture + bank.level_start[lev]
-        st = uv * (side / bank.world_size[texture]).unsqueeze(-1) - 0.5  # (M, 2) texel coordinates
-        base = st.floor()
-        fc, fr = (st - base).unbind(-1)
-        fc, fr = fc.unsqueeze(-1), fr.unsqueeze(-1)
-        col0, row0 = base[:, 0].long() % side, base[:, 1].long() % side
-        col1, row1 = (col0 + 1) % side, (row0 + 1) % side
-        top, bottom = start + row0 * side, start + row1 * side
-        tex = bank.texels
-        value = (tex[top + col0] * (1 - fc) + tex[top + col1] * fc) * (1 - fr)
-        value += (tex[bottom + col0] * (1 - fc) + tex[bottom + col1] * fc) * fr
-        out += value * w_lev
+    frac = torch.remainder(uv / world.unsqueeze(-1), 1.0)  # (M, 2) position within the tile
+    top = (texture * (s + 2) + 1).float()
+    out = None
+    for lev, weight in ((lev0, 1 - w_hi), (lev0 + 1, w_hi)):
+        side = (s >> lev).float()
+        x = bank.level_x[lev].float() + 1 + frac[:, 0] * side  # atlas pixel-edge coordinates
+        y = top + frac[:, 1] * side
+        grid = torch.stack([x / w_atlas * 2 - 1, y / h_atlas * 2 - 1], -1).view(1, 1, -1, 2)
+        value = F.grid_sample(bank.atlas, grid, mode="bilinear", align_corners=False)[0, :, 0].T  # (M, 3)
+        out = value * weight if out is None else out + value * weight
     return out
 

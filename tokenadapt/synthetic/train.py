@@ -12,13 +12,14 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
 
 from tokenadapt.synthetic.metrics import align_scale_shift, evaluate_disparity
-from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel
+from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 
 __all__ = ["TrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
 
@@ -28,17 +29,17 @@ class TrainConfig:
     """The training recipe; ``to_dict`` is recorded in the weights file's metadata."""
 
     seed: int = 0
-    image_size: int = 96
-    train_images: int = 8000  # rendered once, half rooms, half streets
+    image_size: int = 64  # 64 px keeps a step at 0.4-0.8 s on one shared CPU core
+    train_images: int = 10000  # rendered once, half rooms, half streets
     val_images: int = 128  # held-out pinhole renders scored during training
     fov_deg: tuple[float, float] = (50.0, 80.0)  # pinhole horizontal FOV range
-    steps: int = 3000
+    steps: int = 4000
     batch_size: int = 16
     lr: float = 4e-4
     weight_decay: float = 0.05
     warmup: int = 150
     grad_weight: float = 0.5  # weight of the multi-scale gradient-matching term
-    log_every: int = 100
+    log_every: int = 250
     model: SandboxConfig = SandboxConfig()
 
     def to_dict(self) -> dict[str, Any]:
@@ -90,12 +91,25 @@ def _render_set(cfg: TrainConfig, n: int, seed: int, progress: bool) -> dict[str
     return SyntheticDepthDataset("mixed", camera, n, seed=seed).stack(progress=progress)
 
 
-def train_sandbox(cfg: TrainConfig = TrainConfig(), log: Callable[[str], None] = print, progress: bool = True) -> tuple[SandboxDepthModel, dict[str, Any]]:
-    """Train a sandbox model from scratch with recipe ``cfg``.
+def train_sandbox(
+    cfg: TrainConfig = TrainConfig(),
+    log: Callable[[str], None] = print,
+    progress: bool = True,
+    out: str | Path | None = None,
+) -> tuple[SandboxDepthModel, dict[str, Any]]:
+    """Train a sandbox model from scratch with recipe ``cfg`` and save it (atomically).
+
+    Args:
+        cfg: the recipe.
+        log: where progress lines go.
+        progress: show a progress bar while rendering the training set.
+        out: weights file to write; ``None`` means ``default_weights_path()``, so a first use
+            without shipped weights trains once and caches the result where
+            ``load_sandbox_model()`` looks.
 
     Returns:
-        ``(model, summary)``: the model in eval mode and a JSON-serialisable summary (final loss,
-        held-out AbsRel / delta1, wall time) for the weights metadata.
+        ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
+        loss, held-out AbsRel / delta1, wall time, recipe) also stored in the file's metadata.
     """
     torch.manual_seed(cfg.seed)
     t0 = time.time()
@@ -145,7 +159,9 @@ def train_sandbox(cfg: TrainConfig = TrainConfig(), log: Callable[[str], None] =
     model.eval()
     scores = evaluate(model, val)
     summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
-               "train_seconds": time.time() - t0, "recipe": cfg.to_dict()}
+               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "recipe": cfg.to_dict()}
+    path = save_sandbox_model(model, out if out is not None else default_weights_path(), extra=summary)
+    log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return model, summary
 
 

@@ -74,17 +74,19 @@ def _t_planes(o: torch.Tensor, d: torch.Tensor, s: Scene) -> torch.Tensor:
     return torch.where((t > _EPS) & (denom.abs() > 1e-9), t, torch.inf)
 
 
-def _slabs(o: torch.Tensor, inv: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
-    """Slab test. ``inv (N, 1, 3)``, ``lo, hi (B, 3)`` -> entry/exit ``(N, B)`` and near ``(N, B, 3)``."""
-    t1 = (lo - o) * inv  # (N, B, 3)
-    t2 = (hi - o) * inv
-    near = torch.minimum(t1, t2)
-    return near.amax(-1), torch.maximum(t1, t2).amin(-1), near
+def _t_boxes(o: torch.Tensor, inv_t: torch.Tensor, s: Scene) -> torch.Tensor:
+    """``(N, B)`` ray parameters of box hits from outside (inf where none); ``inv_t (3, N)`` is 1 / d.
 
-
-def _t_boxes(o: torch.Tensor, inv: torch.Tensor, s: Scene) -> torch.Tensor:
-    """``(N, B)`` ray parameters of box hits from outside (inf where none)."""
-    t_in, t_out, _ = _slabs(o, inv, s.box_lo, s.box_hi)
+    Slab test one axis at a time on ``(N, B)`` tensors: reducing over a trailing axis of size 3
+    is several times slower on CPU.
+    """
+    t_in = t_out = None
+    for ax in range(3):
+        t1 = inv_t[ax, :, None] * (s.box_lo[:, ax] - o[ax])
+        t2 = inv_t[ax, :, None] * (s.box_hi[:, ax] - o[ax])
+        near, far = torch.minimum(t1, t2), torch.maximum(t1, t2)
+        t_in = near if t_in is None else torch.maximum(t_in, near)
+        t_out = far if t_out is None else torch.minimum(t_out, far)
     return torch.where((t_out >= t_in) & (t_in > _EPS), t_in, torch.inf)
 
 
@@ -192,6 +194,31 @@ def _cull(scene: Scene, axis: torch.Tensor, cos_max_angle: float) -> Scene:
     )
 
 
+_PREPARED: list[tuple] = []  # [(rays, ray_valid, versions, prepared)], most recent first
+
+
+def _prepared(rays: torch.Tensor, ray_valid: torch.Tensor):
+    """Normalised rays, validity, footprint angles ``(N,)`` and the smallest ray z, per ray grid.
+
+    These depend only on the camera, so the last few are kept: datasets render many scenes
+    through one camera. The cache holds the input tensors themselves and checks identity and
+    in-place version counters, so a new or modified tensor is never served stale results.
+    """
+    versions = (rays._version, ray_valid._version)
+    for i, (r, v, ver, out) in enumerate(_PREPARED):
+        if r is rays and v is ray_valid and ver == versions:
+            return out
+    unit = rays.float()
+    unit = unit / unit.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    ok = ray_valid.bool() & torch.isfinite(unit).all(-1)
+    unit = torch.where(ok[..., None], unit, torch.tensor([0.0, 0.0, 1.0]))
+    cos_max = float(unit[..., 2][ok].min()) if ok.any() else 1.0
+    out = (unit, ok, pixel_footprint(unit, ok).reshape(-1), cos_max)
+    _PREPARED.insert(0, (rays, ray_valid, versions, out))
+    del _PREPARED[4:]
+    return out
+
+
 def render(scene: Scene, rays: torch.Tensor, ray_valid: torch.Tensor) -> RenderOutput:
     """Ray-cast ``scene`` along camera-frame rays.
 
@@ -210,27 +237,26 @@ def render(scene: Scene, rays: torch.Tensor, ray_valid: torch.Tensor) -> RenderO
     if ray_valid.shape != rays.shape[:2]:
         raise ValueError(f"ray_valid must have shape {tuple(rays.shape[:2])}, got {tuple(ray_valid.shape)}")
     h, w = rays.shape[:2]
-    rays = rays.float()
-    rays = rays / rays.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    ray_valid = ray_valid.bool() & torch.isfinite(rays).all(-1)
-    rays = torch.where(ray_valid[..., None], rays, torch.tensor([0.0, 0.0, 1.0]))
-    footprint_angle = pixel_footprint(rays, ray_valid).reshape(-1)
+    rays, ray_valid, footprint_angle, cos_max = _prepared(rays, ray_valid)
 
-    scene = _cull(scene, scene.rotation[:, 2], float(rays[..., 2][ray_valid].min()) if ray_valid.any() else 1.0)
+    scene = _cull(scene, scene.rotation[:, 2], cos_max)
     o = scene.origin.float()
     d = rays.reshape(-1, 3) @ scene.rotation.T  # (N, 3) world-frame directions
-    inv = (1.0 / torch.where(d.abs() > 1e-12, d, 1e-12)).unsqueeze(1)  # (N, 1, 3)
+    inv_t = (1.0 / torch.where(d.abs() > 1e-12, d, 1e-12)).T.contiguous()  # (3, N)
+    # Nearest hit over all primitives, one kind at a time (a running minimum, no (N, K) concat).
+    t = torch.full((d.shape[0],), torch.inf)
+    kind = torch.zeros(d.shape[0], dtype=torch.long)
+    prim = torch.zeros(d.shape[0], dtype=torch.long)
     t_side, t_top = _t_cylinders(o, d, scene)
-    candidates = [_t_planes(o, d, scene), _t_boxes(o, inv, scene), _t_spheres(o, d, scene), t_side, t_top]
-    counts = torch.tensor([c.shape[1] for c in candidates])
-    t_all = torch.cat(candidates, dim=1)  # (N, K)
-    if t_all.shape[1] == 0:
-        t_all = torch.full((d.shape[0], 1), torch.inf)
-    t, col = t_all.min(dim=1)
+    for k, t_k in enumerate((_t_planes(o, d, scene), _t_boxes(o, inv_t, scene), _t_spheres(o, d, scene), t_side, t_top)):
+        if t_k.shape[1] == 0:
+            continue
+        best, arg = t_k.min(dim=1)
+        closer = best < t
+        t = torch.where(closer, best, t)
+        kind = torch.where(closer, k, kind)
+        prim = torch.where(closer, arg, prim)
     hit = torch.isfinite(t) & ray_valid.reshape(-1)
-    starts = torch.cumsum(counts, 0) - counts
-    kind = (torch.searchsorted(torch.cumsum(counts, 0), col, right=True)).clamp(max=len(candidates) - 1)
-    prim = col - starts[kind]
 
     rgb = torch.zeros(d.shape[0], 3)
     idx = hit.nonzero()[:, 0]

@@ -1,0 +1,125 @@
+"""The fisheye recipe end to end on the project's synthetic world (the README's first command).
+
+1. renders perspective training images (rooms and streets) and loads the sandbox depth model
+   (a small DPT trained on pinhole renders only; trained on first use if its weights are missing),
+2. trains calibration tokens self-supervised on the perspective renders only (paper Eq. 3),
+3. trains the full fine-tuning baseline with the same loss and data,
+4. evaluates base / +tokens / rectify / fine-tune on held-out *ray-cast* fisheye renders of both
+   families (never warps of perspective images) and on perspective renders,
+5. prints one table, checks that tokens off equals the base model bit for bit, and writes a
+   figure (input | ground truth | base | +tokens | error).
+
+Run: python examples/fisheye_demo.py [--quick] [--out demo_out]
+"""
+
+import argparse
+import copy
+import time
+from pathlib import Path
+
+import torch
+
+import tokenadapt as ta
+from tokenadapt.synthetic import experiment as ex
+from tokenadapt.synthetic.sandbox import default_weights_path, load_sandbox_model
+
+VARIANTS = ("base", "tokens", "rectify", "finetune")
+
+
+def ensure_sandbox():
+    """The sandbox model; trained (about 25 CPU minutes) only when no weights file exists."""
+    if not default_weights_path().is_file():
+        from tokenadapt.synthetic.train import train_sandbox
+
+        print("no sandbox weights found: training them once (this is the slow part)")
+        train_sandbox()
+    return load_sandbox_model()
+
+
+def table(results: dict, names: list[str]) -> str:
+    lines = ["| test set | " + " | ".join(f"{v} AbsRel / δ1" for v in VARIANTS) + " |",
+             "|---|" + "---|" * len(VARIANTS)]
+    for name in names:
+        cells = []
+        for v in VARIANTS:
+            m = results[v][name]
+            cover = "" if m["covered"] > 0.999 else f" ({100 * m['covered']:.0f}% px)"
+            cells.append(f"{m['abs_rel']:.3f} / {m['delta1']:.3f}{cover}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def figure(model, tests, out: Path, tokens_model) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in tests if tests[n].fisheye][:4]
+    fig, axes = plt.subplots(len(names), 5, figsize=(10, 2.1 * len(names)))
+    for row, name in enumerate(names):
+        test = tests[name]
+        image, depth, valid = test.images[:1], test.depth[0], test.valid[0]
+        with torch.no_grad():
+            base = ex.sandbox_adapter(model)(image)[0]
+            tok = ex.sandbox_adapter(tokens_model)(image)[0]
+        inv = torch.where(valid, 1 / depth.clamp_min(1e-3), torch.zeros_like(depth))
+        err = (tok - base).abs()
+        for col, (title, img) in enumerate([("input", image[0].permute(1, 2, 0)), ("ground truth 1/z", inv),
+                                             ("base", base), ("+tokens", tok), ("|tokens - base|", err)]):
+            ax = axes[row, col]
+            ax.imshow(img.numpy(), cmap=None if col == 0 else "magma")
+            ax.set_axis_off()
+            ax.set_title(f"{name}\n{title}" if col == 0 else title, fontsize=7)
+    fig.tight_layout()
+    path = out / "fisheye_demo.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer images and steps (under 3 minutes)")
+    parser.add_argument("--out", default="demo_out", help="folder for the figure and the token file")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    started = time.perf_counter()
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    cfg = ex.ExperimentConfig(seed=args.seed)
+    if args.quick:
+        cfg = ex.ExperimentConfig(seed=args.seed, train_images=128, test_images=12, steps=60, batch_size=16)
+    model = ensure_sandbox()
+    print(f"sandbox model: {sum(p.numel() for p in model.parameters()):,} parameters; tokens: "
+          f"{len(model.blocks)} blocks x {cfg.m} x {model.embed_dim} = {len(model.blocks) * cfg.m * model.embed_dim:,} "
+          f"({100 * ex.parameter_share(model, cfg):.3f}% of the model)")
+    print(f"rendering {cfg.train_images} perspective training images and the test sets ...")
+    train_set = ex.make_train_set(cfg)
+    tests = ex.make_test_sets(cfg, kinds=["perspective", "kb-paper", "kb-160", "unified-150"])
+
+    results = {}
+    for variant in VARIANTS:
+        print(f"variant {variant} ...")
+        results[variant] = ex.run_variant(variant, model, train_set, tests, cfg, out_dir=out, progress=variant in ("tokens", "finetune"))
+    print()
+    print(table(results, list(tests)))
+
+    # Backward compatibility: with the tokens off, the patched model is the base model bit for bit.
+    patched = ex.sandbox_adapter(copy.deepcopy(model))
+    tokens = ta.load_calibration_tokens(patched.model, out / "tokens" / "tokens.safetensors")
+    images = tests["room/perspective"].images
+    with torch.no_grad():
+        base_out = ex.sandbox_adapter(model)(images)
+        with tokens.disabled():
+            off_out = patched(images)
+    print(f"\nperspective check: tokens off equals the base model bit for bit: {torch.equal(base_out, off_out)}")
+    path = figure(model, tests, out, patched.model)
+    print(f"figure: {path}; token file: {out / 'tokens' / 'tokens.safetensors'}")
+    print(f"done in {time.perf_counter() - started:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

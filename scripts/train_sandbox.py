@@ -1,0 +1,47 @@
+"""Train the sandbox depth model on pinhole renders and write its safetensors weights.
+
+    python scripts/train_sandbox.py            # the shipped recipe (36 min on one shared CPU core)
+    python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
+
+The recipe is ``tokenadapt.synthetic.train.TrainConfig``; with the defaults and ``--threads 1``
+this reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from tokenadapt.synthetic.sandbox import default_weights_path
+from tokenadapt.synthetic.train import TrainConfig, train_sandbox
+
+
+def main(argv: list[str] | None = None) -> int:
+    defaults = TrainConfig()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps (default %(default)s)")
+    parser.add_argument("--train-images", type=int, default=defaults.train_images, help="renders in the fixed training set")
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
+    parser.add_argument("--out", type=Path, default=default_weights_path(), help="weights file (default %(default)s)")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
+                              batch_size=args.batch_size, seed=args.seed)
+    t0 = time.time()
+    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out)
+    print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
+          f"delta1 {summary['val_delta1']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

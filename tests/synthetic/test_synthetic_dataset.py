@@ -1,0 +1,45 @@
+"""Dataset of renders and the scene samplers: keys, shapes, determinism, texture bank."""
+
+import pytest
+import torch
+
+from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
+from tokenadapt.synthetic.scenes import sample_scene
+from tokenadapt.synthetic.textures import TEXTURES, texture_bank
+
+
+def test_items_have_documented_keys_shapes_and_types(cameras):
+    ds = SyntheticDepthDataset("mixed", cameras["kb200"], n=2, seed=3)
+    item = ds[0]
+    assert item["image"].shape == (3, 48, 48) and item["image"].dtype == torch.float32
+    assert item["depth"].shape == item["raydist"].shape == item["valid"].shape == (48, 48)
+    assert item["valid"].dtype == torch.bool
+    with pytest.raises(IndexError):
+        ds[2]
+
+
+def test_dataset_is_deterministic_and_seeds_differ():
+    pytest.importorskip("tokenadapt.fisheye")
+    a = SyntheticDepthDataset("street", random_pinhole(24, 24), n=2, seed=1)
+    b = SyntheticDepthDataset("street", random_pinhole(24, 24), n=2, seed=1)
+    c = SyntheticDepthDataset("street", random_pinhole(24, 24), n=2, seed=2)
+    assert torch.equal(a[1]["image"], b[1]["image"]) and not torch.equal(a[1]["image"], c[1]["image"])
+    stacked = a.stack()
+    assert stacked["image"].dtype == torch.uint8 and stacked["image"].shape == (2, 3, 24, 24)
+
+
+def test_scenes_are_deterministic_by_seed_and_vary():
+    a, b, c = sample_scene("room", 9), sample_scene("room", 9), sample_scene("room", 10)
+    assert torch.equal(a.box_lo, b.box_lo) and torch.equal(a.origin, b.origin)
+    assert not torch.equal(a.origin, c.origin)
+    street = sample_scene("street", 0)
+    n = street.plane_offset.numel() + street.box_lo.shape[0] + street.sphere_radius.numel() + street.cyl_radius.numel()
+    assert street.material_texture.shape == (n,) and street.sky
+
+
+def test_texture_bank_covers_every_texture_in_range():
+    bank = texture_bank()
+    assert bank.names == tuple(TEXTURES) and bank.world_size.shape == (len(TEXTURES),)
+    assert 0 <= float(bank.atlas.min()) and float(bank.atlas.max()) <= 1
+    with pytest.raises(ValueError, match="unknown texture"):
+        bank.index("marble")

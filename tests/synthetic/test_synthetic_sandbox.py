@@ -1,0 +1,78 @@
+"""Sandbox model: dynamic sizes, the layout the calibration-token core patches, weights I/O."""
+
+import pytest
+import torch
+import torch.nn as nn
+
+from tokenadapt.synthetic.sandbox import (
+    SandboxConfig,
+    SandboxDepthModel,
+    default_weights_path,
+    load_sandbox_model,
+    save_sandbox_model,
+)
+
+TINY = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16)
+
+
+@pytest.mark.parametrize("size", [(64, 64), (96, 96), (128, 128), (160, 160), (64, 96), (72, 40)])
+def test_forward_shape_on_several_sizes(size):
+    model = SandboxDepthModel(TINY).eval()
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, *size))
+    assert out.shape == (2, *size) and bool((out >= 0).all())
+
+
+def test_layout_the_token_core_expects():
+    from timm.models.vision_transformer import Block
+
+    model = SandboxDepthModel(TINY)
+    assert isinstance(model.blocks, nn.ModuleList) and all(isinstance(b, Block) for b in model.blocks)
+    assert (model.patch_size, model.embed_dim, model.output_kind) == (8, 48, "disparity")
+
+
+def test_tokens_appended_inside_blocks_are_dropped_before_reassembly():
+    """Mimic the core: each block sees 3 extra tokens appended to its input; output shape holds."""
+    model = SandboxDepthModel(TINY).eval()
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        plain = model(x)
+        for blk in model.blocks:
+            original = blk.forward
+            blk.forward = lambda t, f=original: f(torch.cat([t, torch.zeros(t.shape[0], 3, t.shape[2])], 1))
+        patched = model(x)
+    assert patched.shape == plain.shape
+    assert not torch.equal(patched, plain)  # the extra tokens did take part in attention
+
+
+def test_bad_inputs_raise():
+    model = SandboxDepthModel(TINY)
+    with pytest.raises(ValueError, match="multiple of patch_size"):
+        model(torch.rand(1, 3, 30, 32))
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        model(torch.rand(3, 32, 32))
+    with pytest.raises(ValueError, match="taps"):
+        SandboxDepthModel(SandboxConfig(depth=4, taps=(0, 1, 2, 4)))
+    with pytest.raises(ValueError, match="unknown SandboxConfig keys"):
+        SandboxConfig.from_dict({"depth": 2, "width": 3})
+
+
+def test_save_load_roundtrip(tmp_path):
+    model = SandboxDepthModel(TINY).eval()
+    path = save_sandbox_model(model, tmp_path / "m.safetensors", extra={"note": "test"})
+    loaded = load_sandbox_model(path)
+    assert loaded.config == TINY
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x), model(x), atol=2e-2, rtol=2e-2)  # stored as float16
+    with pytest.raises(FileNotFoundError, match="train_sandbox.py"):
+        load_sandbox_model(tmp_path / "missing.safetensors")
+
+
+@pytest.mark.skipif(not default_weights_path().is_file(), reason="no shipped sandbox weights yet")
+def test_shipped_weights_load_and_run():
+    model = load_sandbox_model()
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, 64, 64))
+    assert out.shape == (1, 64, 64) and torch.isfinite(out).all()
+    assert default_weights_path().stat().st_size <= 15_000_000

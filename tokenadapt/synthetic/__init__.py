@@ -1,0 +1,49 @@
+"""The synthetic world and the sandbox depth model.
+
+No machine of this project can download a depth model or a fisheye dataset, so claims that
+calibration tokens help are measured here: procedural rooms and streets, ray-cast through any
+camera of ``tokenadapt.fisheye`` (true fisheye renders, never warps of perspective images), and a
+small DPT trained on pinhole renders only.
+
+>>> from tokenadapt.fisheye import KannalaBrandt
+>>> out = render_camera(sample_scene("street", seed=0), KannalaBrandt.equidistant(190.0, 32, 32))
+>>> out.rgb.shape, out.valid.dtype
+(torch.Size([3, 32, 32]), torch.bool)
+"""
+
+from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
+from tokenadapt.synthetic.metrics import align_scale_shift, depth_metrics, evaluate_disparity
+from tokenadapt.synthetic.raycast import RenderOutput, camera_rays, render, render_camera
+from tokenadapt.synthetic.sandbox import (
+    SandboxConfig,
+    SandboxDepthModel,
+    default_weights_path,
+    load_sandbox_model,
+    save_sandbox_model,
+)
+from tokenadapt.synthetic.scenes import Scene, camera_pose, sample_room, sample_scene, sample_street
+from tokenadapt.synthetic.textures import TEXTURES, texture_bank
+
+__all__ = [
+    "RenderOutput",
+    "SandboxConfig",
+    "SandboxDepthModel",
+    "Scene",
+    "SyntheticDepthDataset",
+    "TEXTURES",
+    "align_scale_shift",
+    "camera_pose",
+    "camera_rays",
+    "default_weights_path",
+    "depth_metrics",
+    "evaluate_disparity",
+    "load_sandbox_model",
+    "random_pinhole",
+    "render",
+    "render_camera",
+    "sample_room",
+    "sample_scene",
+    "sample_street",
+    "save_sandbox_model",
+    "texture_bank",
+]
