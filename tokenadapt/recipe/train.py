@@ -227,8 +227,10 @@ class _Run:
 
     def train_step(self, batch: Any) -> float:
         self.model.train() if self.cfg.method == "finetune" else None
-        loss = self.loss(batch)
+        # Free last step's gradients before the forward: fine-tuning would otherwise hold a
+        # second copy of the weights' size through it (+5% peak memory, benchmarks/train_cost.py).
         self.optimizer.zero_grad(set_to_none=True)
+        loss = self.loss(batch)
         loss.backward()
         self._all_reduce_grads()
         value = float(loss.detach())

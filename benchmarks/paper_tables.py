@@ -1,0 +1,151 @@
+"""The paper's tables in miniature, on the synthetic world, with several seeds (mean ± std).
+
+Every variant trains on perspective renders only and is tested on held-out ray-cast renders:
+
+- Table 1: base vs +tokens on rooms (indoor) and streets (outdoor), one token set for both;
+- Table 2: full fine-tuning vs tokens, on fisheye and on perspective renders;
+- Table 4: single token + L1 -> + log-L1 -> + layer-wise;
+- supplement: loss in the fisheye frame, the same token added at every layer, supervised with
+  ground truth;
+- generalization: tokens trained on Kannala-Brandt warps tested on unified (Mei) renders and on
+  equidistant lenses wider than anything in training.
+
+Writes a Markdown report (default ``benchmarks/RESULTS_paper.md``) and the raw numbers as JSON.
+
+Run: python benchmarks/paper_tables.py [--seeds 0 1 2] [--steps 300] [--out benchmarks/RESULTS_paper.md]
+"""
+
+import argparse
+import json
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from tokenadapt.synthetic import experiment as ex
+from tokenadapt.synthetic.sandbox import load_sandbox_model
+
+# name -> (run_variant variant, TrainConfig overrides)
+VARIANTS = {
+    "base": ("base", {}),
+    "tokens": ("tokens", {}),  # layer-wise + log-L1: the paper's method
+    "finetune": ("finetune", {}),
+    "rectify": ("rectify", {}),
+    "single+l1": ("tokens", {"mode": "single", "loss": "l1"}),
+    "single+logl1": ("tokens", {"mode": "single"}),
+    "fisheye-frame": ("tokens", {"loss_frame": "fisheye"}),
+    "shared": ("tokens", {"mode": "shared"}),
+    "supervised": ("tokens", {"supervised": True}),
+}
+FISHEYE = ["kb-paper", "kb-120", "kb-160", "unified-150"]
+
+
+def fmt(values: list[float]) -> str:
+    mean = statistics.fmean(values)
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{mean:.3f} ± {std:.3f}"
+
+
+def cell(raw: dict, variant: str, test: str, metric: str) -> str:
+    return fmt([seed_result[variant][test][metric] for seed_result in raw.values()])
+
+
+def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
+    """Share of the fisheye gap (AbsRel fisheye - AbsRel perspective) that a variant closes."""
+    shares = []
+    for r in raw.values():
+        persp = r["base"][f"{family}/perspective"]["abs_rel"]
+        base = r["base"][f"{family}/{kind}"]["abs_rel"]
+        var = r[variant][f"{family}/{kind}"]["abs_rel"]
+        shares.append(100 * (base - var) / (base - persp) if base > persp else float("nan"))
+    return fmt(shares) + " %"
+
+
+def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
+    seeds = list(raw)
+    cmd = f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
+    lines = [
+        "# Paper tables in miniature (synthetic world, sandbox model)",
+        "",
+        f"Command: `{cmd}` — {len(seeds)} seeds, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
+        f"{seconds / 60:.0f} min. Sandbox DPT ({share * 100:.3f}% of its parameters are tokens at m={cfg.m}); "
+        f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
+        f"{cfg.source_fov}°); {cfg.test_images} held-out renders per family and camera; {cfg.steps} steps at batch "
+        f"{cfg.batch_size}; tokens Adam lr {cfg.lr}, fine-tuning lr {cfg.finetune_lr}. Metrics: AbsRel / δ1 after "
+        "per-image scale-and-shift alignment in disparity space, z-depth ground truth, cap "
+        f"{cfg.depth_cap} m. Test cameras: `kb-paper` = Kannala-Brandt drawn like the training warps; "
+        "`kb-120`/`kb-160` = equidistant 120°/160°; `unified-150` = Mei model, 150°. All test images are ray-cast.",
+        "",
+        "## Table 1: base vs +tokens (one token set for rooms and streets)",
+        "",
+        "| test set | base AbsRel | +tokens AbsRel | base δ1 | +tokens δ1 | gap closed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for family in ("room", "street"):
+        for kind in ["perspective"] + FISHEYE:
+            t = f"{family}/{kind}"
+            closed = gap_closed(raw, "tokens", family, kind) if kind != "perspective" else "(tokens off)"
+            lines.append(f"| {t} | {cell(raw, 'base', t, 'abs_rel')} | {cell(raw, 'tokens', t, 'abs_rel')} | "
+                         f"{cell(raw, 'base', t, 'delta1')} | {cell(raw, 'tokens', t, 'delta1')} | {closed} |")
+    lines += ["", "## Table 2: full fine-tuning vs tokens (and rectify)", "",
+              "| test set | tokens AbsRel | finetune AbsRel | rectify AbsRel (px covered) | tokens gap closed | finetune gap closed |",
+              "|---|---|---|---|---|---|"]
+    for family in ("room", "street"):
+        for kind in ["perspective", "kb-paper", "kb-160"]:
+            t = f"{family}/{kind}"
+            cover = fmt([r["rectify"][t]["covered"] for r in raw.values()])
+            closed = [gap_closed(raw, v, family, kind) if kind != "perspective" else "—" for v in ("tokens", "finetune")]
+            lines.append(f"| {t} | {cell(raw, 'tokens', t, 'abs_rel')} | {cell(raw, 'finetune', t, 'abs_rel')} | "
+                         f"{cell(raw, 'rectify', t, 'abs_rel')} ({cover}) | {closed[0]} | {closed[1]} |")
+    lines += ["", "## Table 4 and supplement: ablations (AbsRel, fisheye renders drawn like training, both families)", "",
+              "| variant | room/kb-paper | street/kb-paper | room/kb-160 | street/kb-160 |", "|---|---|---|---|---|"]
+    for v in ["base", "single+l1", "single+logl1", "tokens", "fisheye-frame", "shared", "supervised"]:
+        label = {"tokens": "layer-wise + log-L1 (paper)"}.get(v, v)
+        lines.append(f"| {label} | " + " | ".join(cell(raw, v, f"{f}/{k}", "abs_rel") for k in ("kb-paper", "kb-160")
+                                                   for f in ("room", "street")) + " |")
+    lines += ["", "## Generalization: trained on Kannala-Brandt warps, tested on other lenses (AbsRel)", "",
+              "| test set | base | +tokens | gap closed |", "|---|---|---|---|"]
+    for family in ("room", "street"):
+        for kind in ("kb-120", "kb-160", "unified-150"):
+            t = f"{family}/{kind}"
+            lines.append(f"| {t} | {cell(raw, 'base', t, 'abs_rel')} | {cell(raw, 'tokens', t, 'abs_rel')} | "
+                         f"{gap_closed(raw, 'tokens', family, kind)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--test-images", type=int, default=24)
+    parser.add_argument("--train-images", type=int, default=512)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
+    args = parser.parse_args()
+
+    started = time.perf_counter()
+    model = load_sandbox_model()
+    raw: dict[str, dict] = {}
+    json_path = Path(args.out).with_suffix(".json")
+    for seed in args.seeds:
+        cfg = ex.ExperimentConfig(seed=seed, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
+        torch.manual_seed(seed)
+        train_set = ex.make_train_set(cfg)
+        tests = ex.make_test_sets(cfg, kinds=["perspective"] + FISHEYE)
+        raw[str(seed)] = {}
+        for name in args.variants:
+            variant, overrides = VARIANTS[name]
+            t0 = time.perf_counter()
+            raw[str(seed)][name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
+            print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
+    cfg = replace(cfg, seed=0)
+    text = report(raw, args, cfg, time.perf_counter() - started, ex.parameter_share(model, cfg))
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

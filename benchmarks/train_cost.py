@@ -1,0 +1,330 @@
+"""One training step of the token recipe against one step of full fine-tuning (same loss), random weights.
+
+Both steps are `tokenadapt.recipe.train._Run.train_step` on the Depth Anything V2 Small architecture:
+tokens = teacher forward with tokens off (no_grad) + student forward/backward with tokens on, Adam
+on the tokens; finetune = forward of a frozen deepcopy teacher + student forward/backward of all
+weights, Adam on all weights. Gradients are released (`zero_grad(set_to_none=True)`) before each
+step so fine-tuning is not charged for holding last step's gradients through the forward (the
+trainer as written does hold them; `finetune-as-is` measures that).
+
+- time: both runs in one process, steps interleaved A B A B, median per-step seconds and the
+  median of paired ratios;
+- flops: FlopCounterMode over forward and backward (weight-gradient work shows up in backward);
+- saved: bytes autograd keeps for backward, by op, read off the graph (parameters excluded);
+- memory: each variant in its own subprocess; peak = tensors alive at the step's start (weights,
+  teacher, optimizer state, gradients) + the profiler's peak of tensor bytes allocated during one
+  steady-state step; ru_maxrss beside it;
+- lean-conv: the same token step with frozen convolutions saving only their weight (the core change
+  this benchmark recommends; prototyped here on the instance, not in tokenadapt/);
+- ddp: images/s of the token trainer in 2 gloo processes against 1 process, same per-process batch.
+
+    python benchmarks/train_cost.py                       # everything, ~13 min on 2 busy CPU cores
+    python benchmarks/train_cost.py --parts time memory   # a subset
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from overhead import FLOP_MAPPING, build, machine, profile_forward  # noqa: E402
+
+from tokenadapt.recipe.train import TrainConfig, _Run  # noqa: E402
+
+aten = torch.ops.aten
+
+
+# ---------------------------------------------------------------- lean frozen convolutions (prototype)
+class _FrozenConv(torch.autograd.Function):
+    """A convolution whose weight is frozen: saves only the weight, backward computes grad_input only."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, stride, padding, dilation, transposed, output_padding, groups):
+        ctx.save_for_backward(weight)
+        ctx.conf = (x.shape, stride, padding, dilation, transposed, output_padding, groups)
+        return torch.convolution(x, weight, bias, stride, padding, dilation, transposed, output_padding, groups)
+
+    @staticmethod
+    def backward(ctx, grad):
+        # grad_input is the adjoint convolution of grad with the weight: a plain forward conv (the fast
+        # kernels), and it never reads the input, so nothing but the weight had to be saved.
+        (weight,) = ctx.saved_tensors
+        shape, stride, padding, dilation, transposed, output_padding, groups = ctx.conf
+        if transposed:
+            return F.conv2d(grad, weight, None, stride, padding, dilation, groups), *([None] * 8)
+        k = weight.shape[-2:]
+        extra = [shape[2 + i] - ((grad.shape[2 + i] - 1) * stride[i] - 2 * padding[i] + dilation[i] * (k[i] - 1) + 1)
+                 for i in range(2)]
+        return F.conv_transpose2d(grad, weight, None, stride, padding, extra, groups, dilation), *([None] * 8)
+
+
+class _LeanConvForward:
+    def __init__(self, conv: nn.Conv2d | nn.ConvTranspose2d) -> None:
+        self.conv = conv
+
+    def __call__(self, x: torch.Tensor, output_size: Any = None) -> torch.Tensor:
+        c = self.conv
+        if c.weight.requires_grad or not (torch.is_grad_enabled() and x.requires_grad):
+            return type(c).forward(c, x) if output_size is None else type(c).forward(c, x, output_size)
+        transposed = isinstance(c, nn.ConvTranspose2d)
+        out_pad = c._output_padding(x, output_size, c.stride, c.padding, c.kernel_size, 2, c.dilation) \
+            if transposed else (0, 0)
+        return _FrozenConv.apply(x, c.weight, c.bias, c.stride, c.padding, c.dilation, transposed, list(out_pad),
+                                 c.groups)
+
+
+def lean_frozen_convs(model: nn.Module) -> int:
+    """Install `_LeanConvForward` on every zero-padded 2-D (transposed) convolution; returns how many."""
+    n = 0
+    for module in model.modules():
+        if type(module) in (nn.Conv2d, nn.ConvTranspose2d) and module.padding_mode == "zeros" \
+                and not isinstance(module.padding, str):
+            object.__setattr__(module, "forward", _LeanConvForward(module))
+            n += 1
+    return n
+
+
+# ---------------------------------------------------------------- runs
+def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
+    return torch.rand(batch, 3, *size, generator=torch.Generator().manual_seed(seed))  # (B, 3, H, W)
+
+
+def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = "da2-s", out_dir: str | None = None) -> _Run:
+    """A `_Run` for `variant` in tokens | lean-conv | finetune | finetune-as-is."""
+    adapter = build(spec, image_size=size[0])
+    method = "finetune" if variant.startswith("finetune") else "tokens"
+    cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8)
+    run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
+    if variant == "lean-conv":
+        lean_frozen_convs(adapter.model)
+    run.variant = variant
+    return run
+
+
+def step(run: _Run, x: torch.Tensor) -> float:
+    if run.variant != "finetune-as-is":
+        run.optimizer.zero_grad(set_to_none=True)  # fair: no gradients held through the forward
+    return run.train_step(x)
+
+
+def persistent_bytes(run: _Run) -> int:
+    """Bytes of the distinct tensors alive between steps: weights, buffers, teacher, optimizer state, grads."""
+    seen: dict[int, int] = {}
+    modules = [run.model] + ([run.teacher.model] if run.teacher is not None else [])
+    tensors = [t for m in modules for t in (*m.parameters(), *m.buffers())]
+    tensors += [p.grad for p in tensors if isinstance(p, nn.Parameter) and p.grad is not None]
+    tensors += [v for s in run.optimizer.state.values() for v in s.values() if torch.is_tensor(v)]
+    for t in tensors:
+        st = t.untyped_storage()
+        seen[st.data_ptr()] = st.nbytes()
+    return sum(seen.values())
+
+
+def saved_bytes(run: _Run, x: torch.Tensor) -> dict[str, int]:
+    """Bytes autograd saved for backward in one loss forward, by node type (parameters excluded)."""
+    params = {p.untyped_storage().data_ptr() for p in run.model.parameters()}
+    loss = run.loss(x)
+    by_op: dict[str, int] = defaultdict(int)
+    seen, stack, visited = set(), [loss.grad_fn], set()
+    while stack:
+        node = stack.pop()
+        if node is None or node in visited:
+            continue
+        visited.add(node)
+        for attr in dir(node):
+            if attr.startswith("_saved_"):
+                try:
+                    value = getattr(node, attr)
+                except RuntimeError:
+                    continue
+                for t in value if isinstance(value, (tuple, list)) else [value]:
+                    if torch.is_tensor(t):
+                        st = t.untyped_storage()
+                        if st.data_ptr() not in params and st.data_ptr() not in seen:
+                            seen.add(st.data_ptr())
+                            by_op[type(node).__name__] += st.nbytes()
+        stack.extend(fn for fn, _ in node.next_functions)
+    by_op["total"] = sum(by_op.values())
+    return dict(by_op)
+
+
+def step_flops(run: _Run, x: torch.Tensor) -> tuple[int, int]:
+    """(forward FLOPs of the step: teacher + student + warps, backward FLOPs)."""
+    run.optimizer.zero_grad(set_to_none=True)
+    with FlopCounterMode(display=False, custom_mapping=FLOP_MAPPING) as fwd:
+        loss = run.loss(x)
+    with FlopCounterMode(display=False, custom_mapping=FLOP_MAPPING) as bwd:
+        loss.backward()
+    return fwd.get_total_flops(), bwd.get_total_flops()
+
+
+def memory_child(variant: str, size: tuple[int, int], batch: int) -> dict[str, Any]:
+    """In this (fresh) process: one warm-up step, then peak tensor memory of one profiled step."""
+    run = make_run(variant, size, batch)
+    x = images(batch, size)
+    step(run, x)
+    if run.variant == "finetune-as-is":
+        held = persistent_bytes(run)  # gradients of the last step stay alive into the next forward
+    else:
+        run.optimizer.zero_grad(set_to_none=True)
+        held = persistent_bytes(run)
+    window, _ = profile_forward(lambda: step(run, x))
+    return {"variant": variant, "held": held, "window_peak": window, "peak": held + window,
+            "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+            "optimizer_state": sum(v.numel() * v.element_size() for s in run.optimizer.state.values()
+                                   for v in s.values() if torch.is_tensor(v) and v.dim() > 0)}
+
+
+def memory(variants: list[str], size: tuple[int, int], batch: int) -> list[dict[str, Any]]:
+    results = []
+    for v in variants:
+        cmd = [sys.executable, __file__, "--child", v, "--size", f"{size[0]}x{size[1]}", "--batch", str(batch)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        results.append(json.loads(out.strip().splitlines()[-1]))
+    return results
+
+
+def timing(variants: list[str], size: tuple[int, int], batch: int, rounds: int) -> dict[str, list[float]]:
+    runs = {v: make_run(v, size, batch) for v in variants}
+    x = images(batch, size)
+    for run in runs.values():
+        step(run, x)  # warm-up, and Adam's state exists from here on
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for r in range(rounds):
+        order = variants[r % len(variants):] + variants[:r % len(variants)]
+        for v in order:
+            t = time.perf_counter()
+            step(runs[v], x)
+            times[v].append(time.perf_counter() - t)
+    return times
+
+
+# ---------------------------------------------------------------- DDP
+def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: int, init: str, queue) -> None:
+    import torch.distributed as dist
+
+    torch.set_num_threads(threads)
+    if world > 1:
+        dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
+    adapter = build("da2-s", image_size=size[0])
+    cfg = TrainConfig(batch_size=batch, size=size, m=8)
+    run = _Run(adapter, [None] * (batch * world), cfg, Path(tempfile.mkdtemp()))
+    x = images(batch, size, seed=rank)
+    run.train_step(x)  # warm-up
+    if world > 1:
+        dist.barrier()
+    t = time.perf_counter()
+    for _ in range(steps):
+        run.optimizer.zero_grad(set_to_none=True)
+        run.train_step(x)
+    if world > 1:
+        dist.barrier()
+    elapsed = time.perf_counter() - t
+    if rank == 0:
+        queue.put(world * batch * steps / elapsed)
+    if world > 1:
+        dist.destroy_process_group()
+
+
+def ddp_throughput(world: int, threads: int, size, batch: int, steps: int) -> float:
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    init = f"file://{tempfile.mktemp(prefix='ta_ddp_')}"
+    procs = [ctx.Process(target=_ddp_worker, args=(r, world, threads, size, batch, steps, init, queue))
+             for r in range(world)]
+    for p in procs:
+        p.start()
+    rate = queue.get()
+    for p in procs:
+        p.join()
+    return rate
+
+
+# ---------------------------------------------------------------- main
+def mib(b: float) -> str:
+    return f"{b / 2**20:.0f} MiB"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--size", default="518x518")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=3, help="interleaved timed steps per variant")
+    p.add_argument("--parts", nargs="+", default=["time", "flops", "memory", "ddp"],
+                   choices=["time", "flops", "memory", "ddp"])
+    p.add_argument("--ddp-size", default="266x266", help="smaller than --size so the DDP part stays short")
+    p.add_argument("--ddp-steps", type=int, default=2)
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    size = tuple(int(v) for v in args.size.split("x"))
+    if args.child:
+        print(json.dumps(memory_child(args.child, size, args.batch)))
+        return
+    print(f"# machine: {machine()}; load average at start {os.getloadavg()}")
+    print(f"# DA-V2-S, {size[0]}x{size[1]}, batch {args.batch}, m=8 on all 12 blocks, fp32")
+    variants = ["tokens", "lean-conv", "finetune"]
+    if "time" in args.parts:
+        t = timing(variants, size, args.batch, args.rounds)
+        base = t["finetune"]
+        print("\n| step | median s | ratio to finetune (paired median) | all s |\n|---|---|---|---|")
+        for v in variants:
+            ratio = statistics.median(a / b for a, b in zip(t[v], base))
+            print(f"| {v} | {statistics.median(t[v]):.2f} | {ratio:.3f} | {', '.join(f'{s:.2f}' for s in t[v])} |")
+        print(f"# load average {os.getloadavg()}", flush=True)
+    if "flops" in args.parts:
+        print("\n| step | forward GFLOP | backward GFLOP | step GFLOP | ratio to finetune | saved for backward |"
+              " of which conv inputs |\n|---|---|---|---|---|---|---|")
+        rows = {}
+        for v in variants:
+            run = make_run(v, size, args.batch)
+            x = images(args.batch, size)
+            rows[v] = step_flops(run, x), saved_bytes(run, x)
+            del run
+        total_ft = sum(rows["finetune"][0])
+        for v, ((f, b), s) in rows.items():
+            conv = s.get("ConvolutionBackward0", 0)
+            print(f"| {v} | {f / 1e9:.1f} | {b / 1e9:.1f} | {(f + b) / 1e9:.1f} | {(f + b) / total_ft:.3f} "
+                  f"| {mib(s['total'])} | {mib(conv)} |")
+        print(f"# load average {os.getloadavg()}", flush=True)
+    if "memory" in args.parts:
+        res = memory(variants + ["finetune-as-is"], size, args.batch)
+        ft = next(r for r in res if r["variant"] == "finetune")["peak"]
+        print("\n| step | held between steps | peak during step | peak total | ratio to finetune | optimizer state "
+              "| ru_maxrss |\n|---|---|---|---|---|---|---|")
+        for r in res:
+            print(f"| {r['variant']} | {mib(r['held'])} | {mib(r['window_peak'])} | {mib(r['peak'])} "
+                  f"| {r['peak'] / ft:.3f} | {r['optimizer_state']} B | {mib(r['maxrss'])} |")
+        print(f"# load average {os.getloadavg()}", flush=True)
+    if "ddp" in args.parts:
+        dsize = tuple(int(v) for v in args.ddp_size.split("x"))
+        print(f"\n# token trainer, DA-V2-S {dsize[0]}x{dsize[1]}, batch {args.batch} per process, "
+              f"{args.ddp_steps} timed steps after 1 warm-up")
+        print("| processes x threads | images/s | ratio to 1 x 2 |\n|---|---|---|")
+        rates = {}
+        for world, threads in [(1, 2), (2, 1), (1, 1), (2, 2)]:
+            rates[(world, threads)] = ddp_throughput(world, threads, dsize, args.batch, args.ddp_steps)
+            print(f"| {world} x {threads} | {rates[(world, threads)]:.3f} "
+                  f"| {rates[(world, threads)] / rates[(1, 2)]:.3f} |", flush=True)
+        print(f"# load average {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
