@@ -76,3 +76,16 @@ def test_shipped_weights_load_and_run():
         out = model(torch.rand(1, 3, 64, 64))
     assert out.shape == (1, 64, 64) and torch.isfinite(out).all()
     assert default_weights_path().stat().st_size <= 15_000_000
+
+
+def test_tokens_attach_through_the_sandbox_backend(tmp_path):
+    import tokenadapt as ta
+    from tokenadapt.synthetic import SandboxConfig, SandboxDepthModel
+
+    model = SandboxDepthModel(SandboxConfig(depth=2, taps=(0, 1, 1, 1), embed_dim=48, num_heads=2)).eval()
+    tokens = ta.add_calibration_tokens(model, m=2)
+    assert tokens.family == "sandbox" and tokens.num_blocks == 2
+    tokens.save(tmp_path / "t.safetensors")
+    tokens.remove()
+    loaded = ta.load_calibration_tokens(model, tmp_path / "t.safetensors")
+    assert loaded.dim == 48

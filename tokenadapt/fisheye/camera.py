@@ -29,6 +29,9 @@ class Camera(abc.ABC):
     """
 
     param_names: ClassVar[tuple[str, ...]] = ()
+    # True where the model is radially symmetric about (cx, cy) in ((u - cx) / fx, (v - cy) / fy), and
+    # its validity ends at one angle: warp grids then come from a 1-D table (see ``radial``).
+    radial: ClassVar[bool] = False
 
     def _init_params(self, values: dict[str, object], width: int, height: int) -> None:
         check_size(width, height)

@@ -97,6 +97,7 @@ class KannalaBrandt(Camera):
     """
 
     param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4", "max_theta")
+    radial = True
 
     def __init__(self, fx: Scalar, fy: Scalar, cx: Scalar, cy: Scalar, k1: Scalar, k2: Scalar,
                  k3: Scalar, k4: Scalar, width: int, height: int, max_theta: Scalar | None = None) -> None:

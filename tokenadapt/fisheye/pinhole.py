@@ -26,6 +26,7 @@ class Pinhole(Camera):
     """
 
     param_names = ("fx", "fy", "cx", "cy")
+    radial = True
 
     def __init__(self, fx: Scalar, fy: Scalar, cx: Scalar, cy: Scalar, width: int, height: int) -> None:
         self._init_params(dict(fx=fx, fy=fy, cx=cx, cy=cy), width, height)

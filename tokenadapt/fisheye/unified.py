@@ -44,6 +44,7 @@ class UnifiedCamera(Camera):
     """
 
     param_names = ("fx", "fy", "cx", "cy", "xi")
+    radial = True
 
     def __init__(self, fx: Scalar, fy: Scalar, cx: Scalar, cy: Scalar, xi: Scalar, width: int,
                  height: int) -> None:

@@ -16,7 +16,10 @@ OpenCV pixel-centre convention used by the cameras: pixel ``i`` has centre ``i``
   valid region still blend; use ``"nearest"`` where that matters).
 
 Grids are computed once per camera pair: ``WarpGrid`` holds one explicitly, and the two functions
-keep the last few in a small cache keyed by camera identity (cameras are immutable).
+keep the last few in a small cache keyed by camera identity (cameras are immutable). For the package's
+cameras (all radially symmetric) a grid comes from a 1-D table per camera, ~1e-8 px from the
+per-pixel maps (see ``radial``); other cameras, and cameras whose parameters need gradients, take the
+per-pixel ``dst.unproject`` / ``src.project`` path.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import torch.nn.functional as F
 
 from tokenadapt.fisheye._checks import check_choice
 from tokenadapt.fisheye.camera import Camera, pixel_rays
+from tokenadapt.fisheye.radial import radial_grid
 
 Mode = Literal["nearest", "bilinear", "masked_bilinear"]
 _MODES = ("nearest", "bilinear", "masked_bilinear")
@@ -64,16 +68,23 @@ class WarpGrid:
                              f"{dst.batch_shape[0]}; give both the same B, or one unbatched camera")
         self.src_size, self.dst_size = (src.width, src.height), (dst.width, dst.height)
         self.batch_shape = src.batch_shape or dst.batch_shape
-        rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
-        if src.batch_shape and not dst.batch_shape:
-            rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
-        pixels, in_model = src.project(rays)  # (B?, H, W, 2)
+        fast = radial_grid(src, dst)  # a 1-D table per camera pair, ~1e-8 px from the per-pixel maps
+        if fast is None:
+            rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
+            if src.batch_shape and not dst.batch_shape:
+                rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
+            pixels, in_model = src.project(rays)  # (B?, H, W, 2)
+            in_model = valid & in_model
+        else:
+            pixels, in_model = fast
         self.pixels = pixels
-        self.valid = valid & in_model & src.in_image(pixels)
-        size = torch.tensor([src.width, src.height], dtype=pixels.dtype, device=pixels.device)
-        grid = (2 * pixels + 1) / size - 1
+        self.valid = in_model & src.in_image(pixels)
+        scale = torch.tensor([2 / src.width, 2 / src.height], dtype=pixels.dtype, device=pixels.device)
+        grid = torch.addcmul(torch.tensor([1 / src.width - 1, 1 / src.height - 1], dtype=pixels.dtype,
+                                          device=pixels.device), pixels, scale)  # (2 p + 1) / size - 1
         # Invalid entries read the centre: finite, and masked out of the result anyway.
-        self.grid = torch.where(self.valid[..., None], grid, torch.zeros_like(grid))
+        self._all_valid = bool(self.valid.all())
+        self.grid = grid if self._all_valid else grid.masked_fill_(~self.valid[..., None], 0.0)
 
     def apply(self, x: torch.Tensor, mode: Mode = "bilinear", valid: torch.Tensor | None = None,
               fill: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,24 +117,40 @@ class WarpGrid:
         geo_valid = self.valid.to(x.device)
         if not self.batch_shape:
             geo_valid = geo_valid.expand((n,) + geo_valid.shape)
-        if mode == "masked_bilinear":
-            m = torch.ones_like(x[:, :1]) if valid is None else valid[:, None].to(x.dtype)
-            both = self._sample(torch.cat([x * m, m], 1), grid, "bilinear")  # one pass for values and weights
-            num, den = both[:, :c], both[:, c:]
-            ok = den[:, 0] > 1e-4
-            out = num / den.masked_fill(~ok[:, None], 1.0)
+        if valid is not None and bool(valid.all()):
+            valid = None  # nothing to mask: the plain kernels, on C channels instead of C + 1
+        if mode == "masked_bilinear" and valid is None:
+            mode = "bilinear"  # the weights over an all-valid mask sum to 1
+        if valid is None:
+            out, ok = self._sample(x, grid, mode), geo_valid.clone()
+            if self._all_valid:
+                return out, ok
         else:
-            if valid is not None:
-                x = torch.cat([x, valid[:, None].to(x.dtype)], 1)
-            out = self._sample(x, grid, mode)
-            if valid is not None:
-                out, w = out[:, :c], out[:, c]
-                ok = w >= 1 - 1e-4 if mode == "bilinear" else w > 0.5
+            both = self._sample(self._with_mask(x, valid, weigh=mode == "masked_bilinear"), grid,
+                                "bilinear" if mode == "masked_bilinear" else mode)
+            num, w = both[:, :c], both[:, c]
+            if mode == "masked_bilinear":
+                ok = w > 1e-4
+                out = num / w[:, None].clamp_min(1e-4)  # where w is smaller the output is masked below
             else:
-                ok = torch.ones_like(geo_valid)
-        ok = ok & geo_valid
+                out, ok = num, w >= 1 - 1e-4 if mode == "bilinear" else w > 0.5
+            ok = ok & geo_valid
         # In place on grid_sample's output (its backward does not need it): no extra full-size tensors.
         return out.masked_fill_(~ok[:, None], fill), ok
+
+    @staticmethod
+    def _with_mask(x: torch.Tensor, valid: torch.Tensor, weigh: bool) -> torch.Tensor:
+        """``x`` (times the mask if ``weigh``) and the mask as one more channel, ``(N, C + 1, H, W)``."""
+        m = valid[:, None].to(x.dtype)
+        if x.requires_grad:  # out= has no autograd
+            return torch.cat([x * m if weigh else x, m], 1)
+        buf = torch.empty(x.shape[0], x.shape[1] + 1, *x.shape[2:], dtype=x.dtype, device=x.device)
+        if weigh:
+            torch.mul(x, m, out=buf[:, :-1])
+        else:
+            buf[:, :-1] = x
+        buf[:, -1:] = m
+        return buf
 
     def _sample(self, x: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
         n, c, h, w = x.shape

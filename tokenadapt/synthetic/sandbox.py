@@ -23,6 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from tokenadapt.backends import Backend, BlockSpec, register_backend
+
 __all__ = ["SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_model", "save_sandbox_model"]
 
 
@@ -174,6 +176,18 @@ class SandboxDepthModel(nn.Module):
         y = self.head(y)  # (B, 1, 4 * stride-2 size)
         y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
         return F.softplus(y[:, 0])
+
+
+def _is_sandbox(model: nn.Module) -> bool:
+    return isinstance(model, SandboxDepthModel)
+
+
+def _sandbox_blocks(model: nn.Module) -> BlockSpec:
+    return BlockSpec(tuple(model.blocks), model.embed_dim, "sandbox")
+
+
+# A backend of its own, as a user's architecture would have: tokens attach without blocks=.
+SANDBOX_BACKEND = register_backend(Backend("tokenadapt-sandbox", _is_sandbox, _sandbox_blocks))
 
 
 def default_weights_path() -> Path:

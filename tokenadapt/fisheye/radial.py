@@ -1,0 +1,173 @@
+r"""Warp grids for radially symmetric camera pairs from a 1-D table: one inversion per camera, not per pixel.
+
+Every camera here (``radial = True``) maps a ray at angle :math:`\theta` off the axis to normalized
+coordinates :math:`m = ((u - c_x) / f_x, (v - c_y) / f_y)` of radius :math:`\rho(\theta)` along the
+ray's azimuth. So a warp from ``dst``'s pixels to ``src``'s keeps the azimuth and scales the radius:
+
+.. math::
+    m_{src} = m_{dst} \, R(s), \qquad s = |m_{dst}|^2, \qquad
+    R(s) = \rho_{src}(\theta_{dst}(\sqrt{s})) / \sqrt{s},
+
+and :math:`R` is a smooth function of :math:`s` (both radii are odd in :math:`\theta`). It is evaluated
+exactly, through the cameras' own float64 ``unproject`` / ``project`` (Kannala-Brandt's Newton solve
+included), at ``N + 2`` nodes and ``N`` midpoints per camera, and read per pixel from a cubic through
+four neighbouring nodes. The midpoints measure each interval's error: where it exceeds a fraction of
+a pixel (near a Kannala-Brandt turning angle, where a model's validity ends, at a node whose value is
+not finite), the pixels in that interval are computed exactly instead. Intervals past the point where
+a model stops being valid, or past the source image's corner radius, are invalid as a whole: both
+limits are monotone in :math:`s`.
+
+Per-pixel work is further cut by symmetry: :math:`R` depends on :math:`(|m_x|, |m_y|)`, so it is read
+once per distinct pair (a quarter of the image for a centred principal point) and scattered back.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from tokenadapt.fisheye.camera import Camera
+
+_NODES = 2048  # intervals per camera; the cubic's error is ~1e-15 of R on smooth stretches
+_GRAIN = 32768
+_TOL_PX = 1e-8  # an interval whose midpoint is off by more than this (pixels) is computed exactly
+
+
+def radial_grid(src: Camera, dst: Camera) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Source pixels ``(B?, H, W, 2)`` for every ``dst`` pixel centre and whether each has a ray the
+    source images, before the image-bounds check; ``None`` where the fast path does not apply.
+
+    Matches ``src.project(dst.unproject(pixel_grid))`` to ~1e-9 px (see the module docstring).
+    """
+    cams = (src, dst)
+    if not all(getattr(c, "radial", False) for c in cams):
+        return None
+    if any(p.requires_grad for c in cams for p in c.params().values()):
+        return None  # gradients to the cameras need the differentiable per-pixel path
+    out_dtype = torch.promote_types(src.dtype, dst.dtype)
+    device = dst.device
+    batch = src.batch_shape or dst.batch_shape
+    b = batch[0] if batch else 1
+    s64, d64 = src.to(dtype=torch.float64), dst.to(dtype=torch.float64)
+    ps = {n: t.reshape(-1, 1).expand(b, 1) for n, t in s64.params().items()}  # (B, 1)
+    pd = {n: t.reshape(-1, 1).expand(b, 1) for n, t in d64.params().items()}
+
+    # Distinct |m| along each axis of the destination image (pixel centres), and where each pixel reads.
+    us = torch.arange(dst.width, dtype=torch.float64, device=device)
+    vs = torch.arange(dst.height, dtype=torch.float64, device=device)
+    mx, my = (us - pd["cx"]) / pd["fx"], (vs - pd["cy"]) / pd["fy"]  # (B, W), (B, H)
+    ax, ix = _distinct_abs(mx)  # (B, Ux), (B, W) indices into it
+    ay, iy = _distinct_abs(my)
+    s_q = ay[:, :, None] ** 2 + ax[:, None, :] ** 2  # (B, Uy, Ux)
+
+    # The table: R at nodes k * h (k = 0..N+1) and midpoints, exactly, with validity.
+    s_top = s_q.flatten(1).amax(1, keepdim=True).clamp_min(1e-300)  # (B, 1)
+    h = s_top / _NODES
+    k = torch.arange(2 * _NODES + 3, dtype=torch.float64, device=device) / 2  # 0, 0.5, ..., N + 1
+    # In slices of at most ~32k entries, torch's grain size: such ops run on one thread, so they never
+    # wait on a second one (on a loaded machine that wait costs more than the op).
+    step = max(1, _GRAIN // len(k))
+    parts = [_exact_ratio(_pick(s64, j, step), _pick(d64, j, step), {n: t[j:j + step] for n, t in ps.items()},
+                          {n: t[j:j + step] for n, t in pd.items()}, (k * h[j:j + step]).clamp_min(1e-300))
+             for j in range(0, b, step)]
+    ratio, alive = torch.cat([r for r, _ in parts]), torch.cat([a for _, a in parts])  # (B, 2N+3)
+    nodes, mids = ratio[:, 0::2].clone(), ratio[:, 1:-1:2]  # (B, N+2), (B, N+1)
+    # R(0) by extrapolation: evaluated directly it would come from a pixel a hair off the principal point,
+    # whose offset loses ~1e-8 of its value to rounding.
+    nodes[:, 0] = 4 * nodes[:, 1] - 6 * nodes[:, 2] + 4 * nodes[:, 3] - nodes[:, 4]
+    alive_n, alive_m = alive[:, 0::2], alive[:, 1:-1:2]
+    ghost = 4 * nodes[:, :1] - 6 * nodes[:, 1:2] + 4 * nodes[:, 2:3] - nodes[:, 3:4]  # cubic extrapolation
+    a, bb, c, d = torch.cat([ghost, nodes], 1).unfold(1, 4, 1).unbind(-1)  # (B, N) each
+    coef = torch.stack([bb, -a / 3 - bb / 2 + c - d / 6, a / 2 - bb + c / 2, (d - a) / 6 + (bb - c) / 2], -1)
+    at_mid = ((coef[..., 3] / 2 + coef[..., 2]) / 2 + coef[..., 1]) / 2 + coef[..., 0]  # t = 1/2
+    fs = torch.maximum(ps["fx"], ps["fy"])
+    err_px = (at_mid - mids[:, :_NODES]).abs() * torch.sqrt(h * (torch.arange(_NODES, device=device) + 0.5)) * fs
+    live4 = torch.cat([alive_n[:, :1], alive_n], 1).unfold(1, 4, 1).all(-1) & alive_m[:, :_NODES]
+    # Every pixel from a node on is invalid if that node and all after it are (validity is monotone in s;
+    # an isolated failure, e.g. Newton not converging, only makes its intervals exact).
+    dead = (~alive_n[:, :_NODES + 1]).flip(1).cummin(1).values.flip(1)[:, :_NODES]
+    good = live4 & (err_px <= _TOL_PX / 2) & ~dead  # NaN errors are not <= tol: they count as bad
+
+    # Per distinct (|m_y|, |m_x|): interpolate, or compute exactly where the interval is bad. Bad and dead
+    # intervals gather at the end of the table, so two thresholds sort out almost every entry.
+    q = s_q / h[:, :, None]
+    i = q.long().clamp_(0, _NODES - 1)
+    t = q.sub_(i)
+    flat = i + (torch.arange(b, device=device) * _NODES)[:, None, None]
+    c0, c1, c2, c3 = (coef[..., j].reshape(-1).take(flat) for j in range(4))
+    r_q = c0.addcmul_(c1.addcmul_(c2.addcmul_(c3, t), t), t)  # Horner in t
+    idx = torch.arange(_NODES, device=device)
+    first_not_good = torch.where(good, _NODES, idx).amin(1)  # (B,)
+    first_dead = torch.where(dead, idx, _NODES).amin(1)
+    ok_q = i < first_not_good[:, None, None]
+    mixed = (~ok_q & (i < first_dead[:, None, None])).view(-1).nonzero().squeeze(1)  # few entries
+    if len(mixed):
+        at = flat.view(-1)[mixed]
+        is_good = good.reshape(-1)[at]
+        ok_q.view(-1)[mixed] = is_good
+        bad = mixed[~is_good & ~dead.reshape(-1)[at]]
+        if len(bad):
+            r_bad, ok_bad = _exact_ratio(s64, d64, ps, pd, s_q.view(b, -1), bad)
+            r_q.view(-1)[bad], ok_q.view(-1)[bad] = r_bad, ok_bad
+
+    # Back to every pixel: m_src = m_dst * R, then pixels, in the output dtype (R itself is float64-exact).
+    # The two coordinates are planes of one (B, 2, H, W) tensor, so every full-size op runs contiguous.
+    r_q = r_q.to(out_dtype)
+    rows, cols = iy[:, :, None].expand(-1, -1, r_q.shape[-1]), ix[:, None, :].expand(-1, dst.height, -1)
+    r, ok = r_q.gather(1, rows).gather(2, cols), ok_q.gather(1, rows).gather(2, cols)  # (B, H, W)
+    planes = torch.empty(b, 2, dst.height, dst.width, dtype=out_dtype, device=device)
+    torch.addcmul(ps["cx"][:, :, None].to(out_dtype), (ps["fx"] * mx)[:, None, :].to(out_dtype), r, out=planes[:, 0])
+    torch.addcmul(ps["cy"][:, :, None].to(out_dtype), (ps["fy"] * my)[:, :, None].to(out_dtype), r, out=planes[:, 1])
+    pixels = planes.permute(0, 2, 3, 1)  # (B, H, W, 2)
+    return (pixels, ok) if batch else (pixels[0], ok[0])
+
+
+def _pick(cam: Camera, start: int, size: int) -> Camera:
+    """Cameras ``start : start + size`` of a batched camera; an unbatched one as it is."""
+    if not cam.batch_shape:
+        return cam
+    return type(cam)(**{n: t[start:start + size] for n, t in cam.params().items()}, width=cam.width,
+                     height=cam.height)
+
+
+def _distinct_abs(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, n)`` values to their distinct absolute values ``(B, U)`` (padded by repeating the last) and
+    each entry's index into them ``(B, n)``."""
+    absm = m.abs()
+    rows = [torch.unique(row, return_inverse=True) for row in absm]
+    width = max(len(u) for u, _ in rows)
+    vals = torch.stack([torch.cat([u, u[-1:].expand(width - len(u))]) for u, _ in rows])
+    return vals, torch.stack([inv for _, inv in rows])
+
+
+def _exact_ratio(src: Camera, dst: Camera, ps: dict[str, torch.Tensor], pd: dict[str, torch.Tensor],
+                 s: torch.Tensor, where: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``R(s)`` and validity through the cameras' own maps at ``s`` ``(B, n)``, or only at its entries
+    with flat indices ``where`` ``(M,)`` (sorted), returned as ``(M,)``.
+
+    The point sits on the ``+x`` axis of the destination's normalized plane, so ``R`` is the ratio of the
+    two cameras' ``x`` coordinates there.
+    """
+    b = s.shape[0]
+    if where is not None:  # flat indices into s (B, n): pad each camera's entries to the longest row
+        row = where // s.shape[1]
+        counts = torch.bincount(row, minlength=b)
+        starts = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(len(where), device=s.device) - starts[row]
+        pick = torch.zeros(b, int(counts.max()), dtype=torch.long, device=s.device)
+        pick[row, slot] = where % s.shape[1]
+        s = s.gather(1, pick)
+    rho = torch.sqrt(s)
+    u = pd["cx"] + pd["fx"] * rho
+    pixels = torch.stack([u, pd["cy"].expand_as(u)], -1)  # (B, n, 2)
+    rho_d = (u - pd["cx"]) / pd["fx"]  # what dst computes from the rounded pixel
+    rays, ok_d = dst.unproject(pixels)  # an unbatched camera broadcasts over the leading B
+    proj, ok_s = src.project(rays)
+    rho_s = (proj[..., 0] - ps["cx"]) / ps["fx"]
+    ratio = rho_s / rho_d
+    # Past the source image's corner radius every pixel is off the source image (rho_s is monotone).
+    corner = torch.hypot(torch.maximum(ps["cx"] + 0.5, src.width - 0.5 - ps["cx"]) / ps["fx"],
+                         torch.maximum(ps["cy"] + 0.5, src.height - 0.5 - ps["cy"]) / ps["fy"])
+    alive = ok_d & ok_s & (rho_s <= corner * (1 + 1e-9))
+    if where is None:
+        return ratio, alive
+    return ratio[row, slot], alive[row, slot]
