@@ -1,13 +1,14 @@
 # Two entry points, each installs what it needs into .venv first.
-#   make demo   runs the main job (examples/quickstart.py)
-#   make test   runs the test suite
+#   make demo        runs the main job (examples/fisheye_demo.py: the fisheye recipe on the synthetic world)
+#   make test        runs the test suite
+#   make quickstart  the core API in one minute (examples/quickstart.py)
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 # torch 2.14.1 + torchvision 0.29.1 are the pair that imports timm on these machines.
 TORCH := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: demo test install clean
+.PHONY: demo quickstart test install clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,6 +20,9 @@ $(BIN)/.installed: pyproject.toml
 install: $(BIN)/.installed
 
 demo: install
+	$(BIN)/python examples/fisheye_demo.py
+
+quickstart: install
 	$(BIN)/python examples/quickstart.py
 
 test: install
