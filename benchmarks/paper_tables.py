@@ -38,7 +38,12 @@ VARIANTS = {
     "fisheye-frame": ("tokens", {"loss_frame": "fisheye"}),
     "shared": ("tokens", {"mode": "shared"}),
     "supervised": ("tokens", {"supervised": True}),
+    # Knobs the paper does not study (when do tokens earn their keep?):
+    "tokens-fov-sampler": ("tokens", {"camera_kind": "fov", "fov_range": (100.0, 140.0)}),
+    "tokens-lr1e-2": ("tokens", {"lr": 1e-2}),
+    "tokens-m32": ("tokens", {"m": 32}),
 }
+KNOBS = ["tokens-fov-sampler", "tokens-lr1e-2", "tokens-m32"]
 FISHEYE = ["kb-paper", "kb-120", "kb-160", "unified-150"]
 
 
@@ -66,6 +71,8 @@ def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
 def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
     seeds = list(raw)
     cmd = f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
+    if args.merge:  # two invocations: the paper's variants, then the knobs merged into the same JSON
+        cmd += f" --variants {' '.join(args.variants)} --merge {args.merge}` after the run without `--variants"
     lines = [
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
@@ -112,6 +119,15 @@ def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
             t = f"{family}/{kind}"
             lines.append(f"| {t} | {cell(raw, 'base', t, 'abs_rel')} | {cell(raw, 'tokens', t, 'abs_rel')} | "
                          f"{gap_closed(raw, 'tokens', family, kind)} |")
+    knobs = [k for k in KNOBS if all(k in r for r in raw.values())]
+    if knobs:
+        lines += ["", "## Knobs beyond the paper: share of the fisheye gap closed (AbsRel)", "",
+                  "`tokens-fov-sampler`: training warps from the FOV sampler (equidistant-ish 100–140°) instead of the "
+                  "paper's coefficients; `tokens-lr1e-2`: 10× the learning rate; `tokens-m32`: 32 tokens per block.", "",
+                  "| test set | " + " | ".join(["tokens (paper)"] + knobs) + " |", "|---|" + "---|" * (len(knobs) + 1)]
+        for family in ("room", "street"):
+            for kind in FISHEYE:
+                lines.append(f"| {family}/{kind} | " + " | ".join(gap_closed(raw, v, family, kind) for v in ["tokens"] + knobs) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -122,19 +138,20 @@ def main() -> None:
     parser.add_argument("--test-images", type=int, default=24)
     parser.add_argument("--train-images", type=int, default=512)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--merge", default=None, help="JSON of an earlier run to add these variants to")
     parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
     args = parser.parse_args()
 
     started = time.perf_counter()
     model = load_sandbox_model()
-    raw: dict[str, dict] = {}
+    raw: dict[str, dict] = json.loads(Path(args.merge).read_text()) if args.merge else {}
     json_path = Path(args.out).with_suffix(".json")
     for seed in args.seeds:
         cfg = ex.ExperimentConfig(seed=seed, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
         torch.manual_seed(seed)
         train_set = ex.make_train_set(cfg)
         tests = ex.make_test_sets(cfg, kinds=["perspective"] + FISHEYE)
-        raw[str(seed)] = {}
+        raw.setdefault(str(seed), {})
         for name in args.variants:
             variant, overrides = VARIANTS[name]
             t0 = time.perf_counter()

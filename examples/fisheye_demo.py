@@ -98,7 +98,7 @@ def main() -> None:
           f"({100 * ex.parameter_share(model, cfg):.3f}% of the model)")
     print(f"rendering {cfg.train_images} perspective training images and the test sets ...")
     train_set = ex.make_train_set(cfg)
-    tests = ex.make_test_sets(cfg, kinds=["perspective", "kb-paper", "kb-160", "unified-150"])
+    tests = ex.make_test_sets(cfg, kinds=["perspective", "kb-paper", "kb-120", "unified-150"])
 
     results = {}
     for variant in VARIANTS:
