@@ -17,6 +17,7 @@ Run: python benchmarks/paper_tables.py [--seeds 0 1 2] [--steps 300] [--out benc
 
 import argparse
 import json
+import math
 import statistics
 import time
 from dataclasses import replace
@@ -48,6 +49,8 @@ FISHEYE = ["kb-paper", "kb-120", "kb-160", "unified-150"]
 
 
 def fmt(values: list[float]) -> str:
+    if not all(math.isfinite(v) for v in values):
+        return "n/a"  # e.g. no fisheye gap to close (base on fisheye no worse than on perspective)
     mean = statistics.fmean(values)
     std = statistics.stdev(values) if len(values) > 1 else 0.0
     return f"{mean:.3f} ± {std:.3f}"
@@ -65,11 +68,13 @@ def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
         base = r["base"][f"{family}/{kind}"]["abs_rel"]
         var = r[variant][f"{family}/{kind}"]["abs_rel"]
         shares.append(100 * (base - var) / (base - persp) if base > persp else float("nan"))
-    return fmt(shares) + " %"
+    text = fmt(shares)
+    return text if text == "n/a" else text + " %"
 
 
 def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
     seeds = list(raw)
+    duration = "" if math.isnan(seconds) else f"{seconds / 60:.0f} min. "
     cmd = f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
     if args.merge:  # two invocations: the paper's variants, then the knobs merged into the same JSON
         cmd += f" --variants {' '.join(args.variants)} --merge {args.merge}` after the run without `--variants"
@@ -77,7 +82,7 @@ def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
         f"Command: `{cmd}` — {len(seeds)} seeds, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
-        f"{seconds / 60:.0f} min. Sandbox DPT ({share * 100:.3f}% of its parameters are tokens at m={cfg.m}); "
+        f"{duration}Sandbox DPT ({share * 100:.3f}% of its parameters are tokens at m={cfg.m}); "
         f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
         f"{cfg.source_fov}°); {cfg.test_images} held-out renders per family and camera; {cfg.steps} steps at batch "
         f"{cfg.batch_size}; tokens Adam lr {cfg.lr}, fine-tuning lr {cfg.finetune_lr}. Metrics: AbsRel / δ1 after "
@@ -106,7 +111,7 @@ def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
             closed = [gap_closed(raw, v, family, kind) if kind != "perspective" else "—" for v in ("tokens", "finetune")]
             lines.append(f"| {t} | {cell(raw, 'tokens', t, 'abs_rel')} | {cell(raw, 'finetune', t, 'abs_rel')} | "
                          f"{cell(raw, 'rectify', t, 'abs_rel')} ({cover}) | {closed[0]} | {closed[1]} |")
-    lines += ["", "## Table 4 and supplement: ablations (AbsRel, fisheye renders drawn like training, both families)", "",
+    lines += ["", "## Table 4 and supplement: ablations (AbsRel; kb-paper is drawn like the training warps, kb-160 is wider)", "",
               "| variant | room/kb-paper | street/kb-paper | room/kb-160 | street/kb-160 |", "|---|---|---|---|---|"]
     for v in ["base", "single+l1", "single+logl1", "tokens", "fisheye-frame", "shared", "supervised"]:
         label = {"tokens": "layer-wise + log-L1 (paper)"}.get(v, v)
@@ -140,7 +145,13 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--merge", default=None, help="JSON of an earlier run to add these variants to")
     parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the --out JSON, run nothing")
     args = parser.parse_args()
+    if args.report_only:
+        raw = json.loads(Path(args.out).with_suffix(".json").read_text())
+        cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
+        Path(args.out).write_text(report(raw, args, cfg, float("nan"), ex.parameter_share(load_sandbox_model(), cfg)))
+        return
 
     started = time.perf_counter()
     model = load_sandbox_model()
