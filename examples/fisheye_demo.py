@@ -55,20 +55,31 @@ def figure(model, tests, out: Path, tokens_model) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from tokenadapt.recipe.align import align
+    from tokenadapt.recipe.metrics import valid_mask
+
     names = [n for n in tests if tests[n].fisheye][:4]
     fig, axes = plt.subplots(len(names), 5, figsize=(10, 2.1 * len(names)))
     for row, name in enumerate(names):
         test = tests[name]
-        image, depth, valid = test.images[:1], test.depth[0], test.valid[0]
+        image, depth = test.images[:1], test.depth[:1]
+        valid = valid_mask(depth, test.valid[:1], max_depth=80.0)
         with torch.no_grad():
-            base = ex.sandbox_adapter(model)(image)[0]
-            tok = ex.sandbox_adapter(tokens_model)(image)[0]
-        inv = torch.where(valid, 1 / depth.clamp_min(1e-3), torch.zeros_like(depth))
-        err = (tok - base).abs()
-        for col, (title, img) in enumerate([("input", image[0].permute(1, 2, 0)), ("ground truth 1/z", inv),
-                                             ("base", base), ("+tokens", tok), ("|tokens - base|", err)]):
+            preds = [ex.sandbox_adapter(m)(image) for m in (model, tokens_model)]
+        # Scale-and-shift aligned like the metrics, then shown as 1/z on the ground truth's colour scale.
+        base, tok = (align(p, depth, valid, output_kind="disparity", method="scale_shift", depth_cap=80.0)[0] for p in preds)
+        inv = [torch.where(valid[0], 1 / d.clamp_min(1e-3), torch.zeros_like(d)) for d in (depth[0], base, tok)]
+        err = torch.where(valid[0], (tok - depth[0]).abs() / depth[0].clamp_min(1e-3), torch.zeros_like(tok))
+        panels = [("input", image[0].permute(1, 2, 0), {}), ("ground truth 1/z", inv[0], {}),
+                  ("base 1/z (aligned)", inv[1], {}), ("+tokens 1/z (aligned)", inv[2], {}),
+                  ("+tokens AbsRel", err, {"vmin": 0.0, "vmax": 0.5})]
+        vmax = float(inv[0].max())
+        for col, (title, img, kw) in enumerate(panels):
             ax = axes[row, col]
-            ax.imshow(img.numpy(), cmap=None if col == 0 else "magma")
+            if col == 0:
+                ax.imshow(img.numpy())
+            else:
+                ax.imshow(img.numpy(), cmap="magma", **({"vmin": 0.0, "vmax": vmax} if not kw else kw))
             ax.set_axis_off()
             ax.set_title(f"{name}\n{title}" if col == 0 else title, fontsize=7)
     fig.tight_layout()
