@@ -14,6 +14,7 @@ Run: python examples/fisheye_demo.py [--quick] [--out demo_out]
 
 import argparse
 import copy
+import shutil
 import time
 from pathlib import Path
 
@@ -99,6 +100,9 @@ def main() -> None:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    for previous in ("tokens", "finetune"):  # this demo's own runs from an earlier call: start afresh
+        if (out / previous / "checkpoint.pt").is_file():
+            shutil.rmtree(out / previous)
 
     cfg = ex.ExperimentConfig(seed=args.seed)
     if args.quick:
