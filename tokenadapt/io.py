@@ -34,7 +34,7 @@ from torch import nn
 from . import __version__
 from ._atomic import atomic_write
 from .config import TokenSetConfig
-from .tokens import CalibrationTokens, attach, get_calibration_tokens
+from .tokens import CalibrationTokens, attach, prepare
 
 FORMAT = "tokenadapt.calibration_tokens"
 FORMAT_VERSION = 1
@@ -254,15 +254,10 @@ def load_calibration_tokens(
         if name not in header["sets"]:
             raise ValueError(f"names={selected}: {name!r} is not in {str(path)!r}, which has {list(header['sets'])}")
     rename = dict(rename or {})
-    existing = get_calibration_tokens(model)
+    existing, spec = prepare(model, blocks, None)
     if existing is not None:
         num_blocks, dim, taken = existing.num_blocks, existing.dim, set(existing.names)
     else:
-        from .backends import explicit_spec, resolve_blocks
-
-        if not isinstance(model, nn.Module):
-            raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
-        spec = explicit_spec(blocks, None) if blocks is not None else resolve_blocks(model)
         num_blocks, dim, taken = len(spec.blocks), spec.dim, set()
     if header["num_blocks"] != num_blocks:
         raise ValueError(
@@ -285,7 +280,7 @@ def load_calibration_tokens(
             )
         taken.add(new_name)
         configs.append((cfg, tensors[name]))
-    manager = attach(model, blocks, None, freeze_base)
+    manager = existing if existing is not None else attach(model, spec, freeze_base)
     for cfg, tensor in configs:
         manager._insert(cfg, tensor)
     return manager

@@ -359,19 +359,31 @@ def get_calibration_tokens(model: nn.Module) -> CalibrationTokens | None:
     return found if isinstance(found, CalibrationTokens) else None
 
 
-def attach(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None, freeze_base: bool) -> CalibrationTokens:
-    """The model's manager, creating and patching it on first use."""
+def prepare(
+    model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None
+) -> tuple[CalibrationTokens | None, BlockSpec | None]:
+    """Check `model` can take tokens, changing nothing.
+
+    Returns:
+        ``(manager, None)`` when the model already has tokens (checked against
+        ``blocks=``), else ``(None, spec)`` with the blocks a new manager would patch.
+    """
     if not isinstance(model, nn.Module):
         raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
     existing = get_calibration_tokens(model)
     if existing is not None:
         if blocks is not None and tuple(blocks) != existing.blocks:
             raise ValueError("blocks= differs from the blocks this model's tokens already use; use the same blocks")
-        return existing
+        return existing, None
     spec = explicit_spec(blocks, dim) if blocks is not None else resolve_blocks(model)
     for index, block in enumerate(spec.blocks):
         if patched_forward(block) is not None:
             raise ValueError(f"block {index} already carries calibration tokens of another model; remove() them first")
+    return None, spec
+
+
+def attach(model: nn.Module, spec: BlockSpec, freeze_base: bool) -> CalibrationTokens:
+    """Create the model's manager over `spec`'s blocks (from `prepare`) and patch them."""
     manager = CalibrationTokens(spec, model)
     if freeze_base:
         manager._frozen = [(p, p.requires_grad) for p in model.parameters()]
@@ -421,21 +433,12 @@ def add_calibration_tokens(
     Returns:
         The model's `CalibrationTokens` (one per model), with the new set active.
     """
-    probe = explicit_spec(blocks, dim) if blocks is not None else None
-    num_blocks = len(probe.blocks) if probe is not None else None
-    existing = get_calibration_tokens(model)
-    if num_blocks is None:
-        num_blocks = existing.num_blocks if existing is not None else len(_resolve_quietly(model).blocks)
+    existing, spec = prepare(model, blocks, dim)
+    num_blocks = existing.num_blocks if existing is not None else len(spec.blocks)
     # Validate everything before touching the model, so bad input changes nothing.
     TokenSetConfig(check_name(name), mode, normalize_layers(layers, num_blocks), m, 1, num_blocks, init, init_std)
     if existing is not None and name in existing.names:
         raise ValueError(f"name={name!r} already names a token set on this model ({existing.names}); pick another name")
-    manager = attach(model, blocks, dim, freeze_base)
+    manager = existing if existing is not None else attach(model, spec, freeze_base)
     manager.add_set(name, layers, m, mode, init=init, init_std=init_std, generator=generator)
     return manager
-
-
-def _resolve_quietly(model: nn.Module) -> BlockSpec:
-    if not isinstance(model, nn.Module):
-        raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
-    return resolve_blocks(model)
