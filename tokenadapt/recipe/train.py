@@ -226,7 +226,8 @@ class _Run:
         return masked_loss(pred, target, valid, self.cfg.loss)
 
     def train_step(self, batch: Any) -> float:
-        self.model.train() if self.cfg.method == "finetune" else None
+        if self.cfg.method == "finetune":
+            self.model.train()
         # Free last step's gradients before the forward: fine-tuning would otherwise hold a
         # second copy of the weights' size through it (+5% peak memory, benchmarks/train_cost.py).
         self.optimizer.zero_grad(set_to_none=True)

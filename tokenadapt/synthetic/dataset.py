@@ -72,6 +72,12 @@ class SyntheticDepthDataset(Dataset):
         """The seed of item ``index``'s scene (also drives its camera draw)."""
         return self.seed * 1_000_003 + index
 
+    def camera_for(self, index: int) -> object:
+        """The camera that renders item ``index`` (drawn from ``scene_seed(index) + 7919`` when drawn)."""
+        if self._fixed_rays is not None:
+            return self.camera
+        return self.camera(torch.Generator().manual_seed(self.scene_seed(index) + 7919))
+
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < self.n:
             raise IndexError(f"index {index} out of range for a dataset of {self.n} renders")
@@ -80,8 +86,7 @@ class SyntheticDepthDataset(Dataset):
         if self._fixed_rays is not None:
             rays, ray_valid = self._fixed_rays
         else:
-            gen = torch.Generator().manual_seed(self.scene_seed(index) + 7919)
-            rays, ray_valid = camera_rays(self.camera(gen))
+            rays, ray_valid = camera_rays(self.camera_for(index))
         out = render(scene, rays, ray_valid)
         return {"image": out.rgb, "depth": out.zdepth, "raydist": out.raydist, "valid": out.valid}
 

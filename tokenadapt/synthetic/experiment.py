@@ -34,6 +34,7 @@ from tokenadapt.recipe.metrics import batch_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.train import TrainConfig, train_tokens
 from tokenadapt.synthetic.dataset import SyntheticDepthDataset
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model
+from tokenadapt.tokens import get_calibration_tokens
 
 __all__ = ["ExperimentConfig", "TestSet", "make_test_sets", "make_train_set", "run_variant", "sandbox_adapter", "score"]
 
@@ -131,10 +132,7 @@ def make_test_sets(cfg: ExperimentConfig, kinds: list[str] | None = None) -> dic
         for f, family in enumerate(("room", "street")):
             data = SyntheticDepthDataset(family, camera, cfg.test_images, seed=50_000 + 97 * cfg.seed + f)
             items = [data[i] for i in range(len(data))]
-            drawn = callable(camera) and not hasattr(camera, "unproject")
-            # The same draw SyntheticDepthDataset makes for item i (its seed + 7919).
-            gen_cams = [camera(torch.Generator().manual_seed(data.scene_seed(i) + 7919)) if drawn else camera
-                        for i in range(len(data))]
+            gen_cams = [data.camera_for(i) for i in range(len(data))]
             out[f"{family}/{kind}"] = TestSet(
                 f"{family}/{kind}", torch.stack([it["image"] for it in items]), torch.stack([it["depth"] for it in items]),
                 torch.stack([it["valid"] for it in items]), gen_cams, kind != "perspective",
@@ -212,7 +210,7 @@ def run_variant(
             pred, covered = predict_rectify(adapter, test)
             results[name] = score(pred, test, cfg, covered)
             continue
-        tokens = getattr(model, "_tokenadapt", None)
+        tokens = get_calibration_tokens(model)
         use_tokens = variant == "tokens" and test.fisheye
         if tokens is not None and not use_tokens:
             with tokens.disabled():
