@@ -2,9 +2,11 @@
 
 One training step of the recipe warps a batch of perspective images to fisheye (T, bilinear) and the
 predicted depth back (T^-1, masked bilinear). The recipe draws fresh cameras every step, so it times
-both the grid build and the resampling with per-sample random cameras, the resampling done by
-cv2.remap one image at a time on the same maps (same thread count), and one forward+backward pass of
-a Depth-Anything-V2-Small-sized model (random weights), and prints the ratios and the machine load.
+both the grid build and the resampling with per-sample random cameras, beside the same work done with
+OpenCV (maps from cv2.fisheye.initUndistortRectifyMap / cv2.fisheye.undistortPoints, resampling by
+cv2.remap one image at a time, same thread count), and one forward+backward pass of a
+Depth-Anything-V2-Small-sized model (random weights), and prints the ratios and the machine load.
+torch and OpenCV runs alternate (A B A B ...); ratios are medians of the per-pair ratios.
 
     python benchmarks/geometry.py            # batch 16 at 518 x 518, ~1-2 minutes on 2 CPU cores
     python benchmarks/geometry.py --help
@@ -32,6 +34,45 @@ def timed(fn, repeats):
     return statistics.median(times)
 
 
+def interleaved(fns, repeats):
+    """Median seconds of each of ``fns`` (name -> callable) run in turn, and the per-round times."""
+    for fn in fns.values():
+        fn()  # warm-up
+    rounds = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            rounds[name].append(time.perf_counter() - t)
+    return {name: statistics.median(ts) for name, ts in rounds.items()}, rounds
+
+
+def ratio(rounds, a, b):
+    """Median over rounds of ``a``'s time over ``b``'s (pairs measured back to back)."""
+    return statistics.median(x / y for x, y in zip(rounds[a], rounds[b]))
+
+
+def cv2_maps(src, cams):
+    """OpenCV's own maps for both directions, float32 (map_x, map_y) per camera.
+
+    Undo (fisheye -> pinhole): initUndistortRectifyMap. Synthesis (pinhole -> fisheye): the pinhole
+    pixel of every fisheye pixel, i.e. undistortPoints of the fisheye pixel grid with P = the pinhole K.
+    """
+    k_src = np.array([[src.fx.item(), 0, src.cx.item()], [0, src.fy.item(), src.cy.item()], [0, 0, 1]])
+    w, h = cams.width, cams.height
+    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1)
+    fwd, bwd = [], []
+    for i in range(cams.batch_shape[0]):
+        p = {n: t[i].item() for n, t in cams.params().items()}
+        k = np.array([[p["fx"], 0, p["cx"]], [0, p["fy"], p["cy"]], [0, 0, 1]])
+        d = np.array([p["k1"], p["k2"], p["k3"], p["k4"]])
+        bwd.append(cv2.fisheye.initUndistortRectifyMap(k, d, np.eye(3), k_src, (src.width, src.height),
+                                                      cv2.CV_32FC1))
+        pts = cv2.fisheye.undistortPoints(grid.reshape(-1, 1, 2), k, d, P=k_src).reshape(h, w, 2)
+        fwd.append((np.ascontiguousarray(pts[..., 0], np.float32), np.ascontiguousarray(pts[..., 1], np.float32)))
+    return fwd, bwd
+
+
 def model_step_seconds(batch, size):
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
@@ -55,7 +96,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=16, help="images per step")
     parser.add_argument("--size", type=int, default=518, help="square image size in pixels")
-    parser.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
+    parser.add_argument("--repeats", type=int, default=21, help="alternating rounds (medians reported)")
     parser.add_argument("--model-batch", type=int, default=4,
                         help="batch for the model pass, scaled linearly to --batch (CPU time and memory)")
     parser.add_argument("--skip-model", action="store_true", help="do not time the model pass")
@@ -75,8 +116,10 @@ def main():
     images = torch.rand(b, 3, s, s, generator=gen)
     depth = 1 + torch.rand(b, 1, s, s, generator=gen)
 
-    grid_seconds = timed(lambda: (WarpGrid(src, cams), WarpGrid(cams, src)), args.repeats)
-    forward, backward = WarpGrid(src, cams), WarpGrid(cams, src)
+    def torch_grids():
+        return WarpGrid(src, cams), WarpGrid(cams, src)
+
+    forward, backward = torch_grids()
 
     def torch_step():
         fish, valid = forward.apply(images, "bilinear")
@@ -103,19 +146,25 @@ def main():
             den = cv2.remap(valid_np[i], *maps_b[i], lin, borderMode=rep)
             np.divide(num, den, out=np.zeros_like(num), where=den > 1e-4)
 
-    t_torch = timed(torch_step, args.repeats)
-    t_cv2 = timed(cv2_step, args.repeats)
+    med, rounds = interleaved({"torch": torch_step, "cv2": cv2_step}, args.repeats)
+    t_torch, t_cv2 = med["torch"], med["cv2"]
+    gmed, grounds = interleaved({"torch": torch_grids, "cv2": lambda: cv2_maps(src, cams)},
+                                max(3, args.repeats // 4))
+    grid_seconds = gmed["torch"]
     load = os.getloadavg()
     print(f"tokenadapt.fisheye benchmark: batch {b}, {s}x{s}, fit={args.fit!r} ({sum(all_valid)}/{b} fisheye frames "
           f"without border), torch {torch.__version__} ({torch.get_num_threads()} threads), OpenCV "
-          f"{cv2.__version__} ({cv2.getNumThreads()} threads)")
+          f"{cv2.__version__} ({cv2.getNumThreads()} threads), {args.repeats} alternating rounds")
     print(f"  machine load (1-min average, {os.cpu_count()} CPUs): {load_before[0]:.2f} at start, {load[0]:.2f} "
           f"after the geometry timings")
-    print(f"  grids, both directions, per camera batch:             {grid_seconds * 1e3:8.1f} ms")
+    print(f"  grids, both directions, tokenadapt.fisheye:           {grid_seconds * 1e3:8.1f} ms")
+    print(f"  maps, both directions, cv2.fisheye:                   {gmed['cv2'] * 1e3:8.1f} ms")
+    print(f"  grids / cv2 maps:                                     {ratio(grounds, 'torch', 'cv2'):8.2f}x")
     print(f"  synthesis + undo, torch grid_sample:                  {t_torch * 1e3:8.1f} ms")
     print(f"  synthesis + undo, cv2.remap loop (maps given):        {t_cv2 * 1e3:8.1f} ms")
-    print(f"  torch / cv2.remap:                                    {t_torch / t_cv2:8.2f}x")
-    print(f"  torch incl. grid build / cv2.remap:                   {(t_torch + grid_seconds) / t_cv2:8.2f}x")
+    print(f"  torch / cv2.remap:                                    {ratio(rounds, 'torch', 'cv2'):8.2f}x")
+    print(f"  torch / cv2, both including their map build:          "
+          f"{(t_torch + grid_seconds) / (t_cv2 + gmed['cv2']):8.2f}x")
     if not args.skip_model:
         mb = min(args.model_batch, b)
         t_model, n_params = model_step_seconds(mb, s)

@@ -32,11 +32,14 @@ _GRAIN = 32768
 _TOL_PX = 1e-8  # an interval whose midpoint is off by more than this (pixels) is computed exactly
 
 
-def radial_grid(src: Camera, dst: Camera) -> tuple[torch.Tensor, torch.Tensor] | None:
+def radial_grid(src: Camera, dst: Camera, normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Source pixels ``(B?, H, W, 2)`` for every ``dst`` pixel centre and whether each has a ray the
     source images, before the image-bounds check; ``None`` where the fast path does not apply.
 
-    Matches ``src.project(dst.unproject(pixel_grid))`` to ~1e-9 px (see the module docstring).
+    Matches ``src.project(dst.unproject(pixel_grid))`` to ~1e-9 px (see the module docstring); pixels
+    without a ray are NaN. With ``normalized`` the coordinates come as ``grid_sample``'s
+    (``align_corners=False``), ``(2 p + 1) / size - 1``, from the same single pass per coordinate, and
+    the mask is ``None``: the NaNs are the only record (one full-size pass fewer for ``WarpGrid``).
     """
     cams = (src, dst)
     if not all(getattr(c, "radial", False) for c in cams):
@@ -111,13 +114,21 @@ def radial_grid(src: Camera, dst: Camera) -> tuple[torch.Tensor, torch.Tensor] |
 
     # Back to every pixel: m_src = m_dst * R, then pixels, in the output dtype (R itself is float64-exact).
     # The two coordinates are planes of one (B, 2, H, W) tensor, so every full-size op runs contiguous.
-    r_q = r_q.to(out_dtype)
+    # Invalid entries carry NaN through the one gather, so validity needs no second full-size gather.
+    r_q = r_q.masked_fill_(~ok_q, float("nan")).to(out_dtype)
     rows, cols = iy[:, :, None].expand(-1, -1, r_q.shape[-1]), ix[:, None, :].expand(-1, dst.height, -1)
-    r, ok = r_q.gather(1, rows).gather(2, cols), ok_q.gather(1, rows).gather(2, cols)  # (B, H, W)
+    r = r_q.gather(1, rows).gather(2, cols)  # (B, H, W)
+    cx, cy, fx, fy = ps["cx"], ps["cy"], ps["fx"], ps["fy"]
+    if normalized:  # fold (2 p + 1) / size - 1 into the affine map from m_src to pixels
+        cx, fx = (2 * cx + 1) / src.width - 1, 2 * fx / src.width
+        cy, fy = (2 * cy + 1) / src.height - 1, 2 * fy / src.height
     planes = torch.empty(b, 2, dst.height, dst.width, dtype=out_dtype, device=device)
-    torch.addcmul(ps["cx"][:, :, None].to(out_dtype), (ps["fx"] * mx)[:, None, :].to(out_dtype), r, out=planes[:, 0])
-    torch.addcmul(ps["cy"][:, :, None].to(out_dtype), (ps["fy"] * my)[:, :, None].to(out_dtype), r, out=planes[:, 1])
+    torch.addcmul(cx[:, :, None].to(out_dtype), (fx * mx)[:, None, :].to(out_dtype), r, out=planes[:, 0])
+    torch.addcmul(cy[:, :, None].to(out_dtype), (fy * my)[:, :, None].to(out_dtype), r, out=planes[:, 1])
     pixels = planes.permute(0, 2, 3, 1)  # (B, H, W, 2)
+    if normalized:
+        return (pixels, None) if batch else (pixels[0], None)
+    ok = ~r.isnan()  # r is finite wherever ok_q is (bad intervals were computed exactly)
     return (pixels, ok) if batch else (pixels[0], ok[0])
 
 

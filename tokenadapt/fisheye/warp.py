@@ -7,7 +7,8 @@ are the same in both frames; see ``depth`` for converting between them).
 
 Resampling uses ``torch.nn.functional.grid_sample`` with ``align_corners=False``, which matches the
 OpenCV pixel-centre convention used by the cameras: pixel ``i`` has centre ``i`` and the image spans
-``[-0.5, W - 0.5]``. Modes:
+``[-0.5, W - 0.5]``. Values between the outer pixel centres and the image edge replicate the border
+(OpenCV's ``BORDER_REPLICATE``). Modes:
 
 - ``"bilinear"``: for images. With a ``valid`` mask, an output is valid only if all four taps are.
 - ``"nearest"``: for depth; never mixes values.
@@ -38,6 +39,7 @@ from tokenadapt.fisheye.radial import radial_grid
 Mode = Literal["nearest", "bilinear", "masked_bilinear"]
 _MODES = ("nearest", "bilinear", "masked_bilinear")
 _CACHE_SIZE = 8
+_OUTSIDE = -4.0  # a grid coordinate whose bilinear and nearest taps all miss the image
 _cache: OrderedDict[tuple[int, int], tuple[weakref.ref, weakref.ref, "WarpGrid"]] = OrderedDict()
 
 
@@ -46,10 +48,11 @@ class WarpGrid:
 
     Attributes:
         pixels: source pixel coordinates ``(H, W, 2)`` or ``(B, H, W, 2)`` per destination pixel, in the
-            layout of ``cv2.fisheye.initUndistortRectifyMap``'s maps.
+            layout of ``cv2.fisheye.initUndistortRectifyMap``'s maps (a property, built on first use).
         valid: ``(H, W)`` or ``(B, H, W)`` bool: the destination pixel has a ray, the source camera
             images it, and it lands on the source image.
-        grid: the same coordinates normalized for ``grid_sample`` (``align_corners=False``).
+        grid: the same coordinates for ``grid_sample`` (``align_corners=False``, zero padding): normalized,
+            clamped to the outer pixel centres, and far outside the image where ``valid`` is False.
 
     >>> from tokenadapt.fisheye import KannalaBrandt, Pinhole
     >>> src, dst = Pinhole.from_fov(90.0, 64, 48), KannalaBrandt.equidistant(120.0, 64, 48)
@@ -68,23 +71,37 @@ class WarpGrid:
                              f"{dst.batch_shape[0]}; give both the same B, or one unbatched camera")
         self.src_size, self.dst_size = (src.width, src.height), (dst.width, dst.height)
         self.batch_shape = src.batch_shape or dst.batch_shape
-        fast = radial_grid(src, dst)  # a 1-D table per camera pair, ~1e-8 px from the per-pixel maps
+        self._cameras = (src, dst)  # immutable; kept to rebuild ``pixels`` on request
+        self._pixels: torch.Tensor | None = None
+        fast = radial_grid(src, dst, normalized=True)  # a 1-D table per camera pair, ~1e-8 px from per-pixel maps
         if fast is None:
-            rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
-            if src.batch_shape and not dst.batch_shape:
-                rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
-            pixels, in_model = src.project(rays)  # (B?, H, W, 2)
-            in_model = valid & in_model
+            pixels, in_model = _per_pixel_map(src, dst)
+            self._pixels = pixels
+            scale = torch.tensor([2 / src.width, 2 / src.height], dtype=pixels.dtype, device=pixels.device)
+            offset = torch.tensor([1 / src.width - 1, 1 / src.height - 1], dtype=pixels.dtype, device=pixels.device)
+            grid = torch.addcmul(offset, pixels, scale)  # (2 p + 1) / size - 1
         else:
-            pixels, in_model = fast
-        self.pixels = pixels
-        self.valid = in_model & src.in_image(pixels)
-        scale = torch.tensor([2 / src.width, 2 / src.height], dtype=pixels.dtype, device=pixels.device)
-        grid = torch.addcmul(torch.tensor([1 / src.width - 1, 1 / src.height - 1], dtype=pixels.dtype,
-                                          device=pixels.device), pixels, scale)  # (2 p + 1) / size - 1
-        # Invalid entries read the centre: finite, and masked out of the result anyway.
-        self._all_valid = bool(self.valid.all())
-        self.grid = grid if self._all_valid else grid.masked_fill_(~self.valid[..., None], 0.0)
+            grid, in_model = fast  # in_model None: NaN coordinates mark the pixels without a ray
+        # On the image <=> |grid| <= 1 (the image spans [-0.5, size - 0.5]); NaN compares False.
+        gx, gy = grid.unbind(-1)
+        valid = (gx.abs() <= 1).logical_and_(gy.abs() <= 1)
+        self.valid = valid if in_model is None else valid.logical_and_(in_model)
+        self._all_valid = all_true(self.valid)
+        # Clamped to the outer pixel centres, zero padding reads what border padding would; invalid entries
+        # point far outside, so they sample exactly 0 and ``apply`` needs no masking pass for ``fill=0``.
+        # In place, one coordinate plane at a time (contiguous for the radial path's layout).
+        gx.clamp_(1 / src.width - 1, 1 - 1 / src.width)
+        gy.clamp_(1 / src.height - 1, 1 - 1 / src.height)
+        self.grid = grid if self._all_valid else grid.masked_fill_(~self.valid[..., None], _OUTSIDE)
+
+    @property
+    def pixels(self) -> torch.Tensor:
+        """Source pixel coordinates ``(B?, H, W, 2)`` per destination pixel (NaN where there is no ray), in
+        the layout of ``cv2.fisheye.initUndistortRectifyMap``'s maps; computed on first use."""
+        if self._pixels is None:
+            fast = radial_grid(*self._cameras)
+            self._pixels = (_per_pixel_map(*self._cameras) if fast is None else fast)[0]
+        return self._pixels
 
     def apply(self, x: torch.Tensor, mode: Mode = "bilinear", valid: torch.Tensor | None = None,
               fill: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -117,14 +134,14 @@ class WarpGrid:
         geo_valid = self.valid.to(x.device)
         if not self.batch_shape:
             geo_valid = geo_valid.expand((n,) + geo_valid.shape)
-        if valid is not None and bool(valid.all()):
+        if valid is not None and all_true(valid):
             valid = None  # nothing to mask: the plain kernels, on C channels instead of C + 1
         if mode == "masked_bilinear" and valid is None:
             mode = "bilinear"  # the weights over an all-valid mask sum to 1
         if valid is None:
             out, ok = self._sample(x, grid, mode), geo_valid.clone()
-            if self._all_valid:
-                return out, ok
+            if self._all_valid or fill == 0:
+                return out, ok  # invalid grid entries point outside the image: they sampled exactly 0
         else:
             both = self._sample(self._with_mask(x, valid, weigh=mode == "masked_bilinear"), grid,
                                 "bilinear" if mode == "masked_bilinear" else mode)
@@ -155,11 +172,26 @@ class WarpGrid:
     def _sample(self, x: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
         n, c, h, w = x.shape
         if self.batch_shape:
-            return F.grid_sample(x, grid, mode=mode, padding_mode="border", align_corners=False)
+            return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
         # One grid for the whole batch: fold the batch into channels, so the grid is read once.
-        out = F.grid_sample(x.reshape(1, n * c, h, w), grid[None], mode=mode, padding_mode="border",
+        out = F.grid_sample(x.reshape(1, n * c, h, w), grid[None], mode=mode, padding_mode="zeros",
                             align_corners=False)
         return out.reshape(n, c, *out.shape[-2:])
+
+
+def all_true(mask: torch.Tensor) -> bool:
+    """``bool(mask.all())`` for a bool tensor, ~15x faster on CPU: ``Tensor.all`` on bool is not vectorized
+    there (1 ms for a batch of 16 masks at 518 x 518), a byte-wise minimum is."""
+    return mask.numel() == 0 or bool(mask.view(torch.uint8).amin())
+
+
+def _per_pixel_map(src: Camera, dst: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """``src.project(dst.unproject(...))`` at every ``dst`` pixel: ``(B?, H, W, 2)`` pixels and validity."""
+    rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
+    if src.batch_shape and not dst.batch_shape:
+        rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
+    pixels, in_model = src.project(rays)  # (B?, H, W, 2)
+    return pixels, valid & in_model
 
 
 def warp_grid(src: Camera, dst: Camera) -> WarpGrid:
