@@ -6,9 +6,11 @@ both the grid build and the resampling with per-sample random cameras, beside th
 OpenCV (maps from cv2.fisheye.initUndistortRectifyMap / cv2.fisheye.undistortPoints, resampling by
 cv2.remap one image at a time, same thread count), and one forward+backward pass of a
 Depth-Anything-V2-Small-sized model (random weights), and prints the ratios and the machine load.
-torch and OpenCV runs alternate (A B A B ...); ratios are medians of the per-pair ratios.
+torch and OpenCV runs alternate (A B A B ...); ratios are medians of the per-pair ratios. Like the
+`tokenadapt` CLI, the script first calls `tokenadapt.keep_freed_memory()` (`--release-memory`: not).
 
     python benchmarks/geometry.py            # batch 16 at 518 x 518, ~1-2 minutes on 2 CPU cores
+    python benchmarks/geometry.py --release-memory   # glibc's default malloc: +10 ms of page zeroing for torch
     python benchmarks/geometry.py --help
 """
 
@@ -21,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from tokenadapt import keep_freed_memory
 from tokenadapt.fisheye import Pinhole, WarpGrid, sample_fisheye_cameras
 
 
@@ -103,7 +106,10 @@ def main():
     parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: torch's)")
     parser.add_argument("--fit", choices=("fill", "fit"), default="fill",
                         help="camera focal rule: 'fill' (no empty border) or 'fit' (a border, so depth is masked)")
+    parser.add_argument("--release-memory", action="store_true",
+                        help="leave glibc's malloc as it is (each 52 MB batch tensor is then fresh, zeroed pages)")
     args = parser.parse_args()
+    kept = False if args.release_memory else keep_freed_memory()
     b, s = args.batch, args.size
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -154,7 +160,8 @@ def main():
     load = os.getloadavg()
     print(f"tokenadapt.fisheye benchmark: batch {b}, {s}x{s}, fit={args.fit!r} ({sum(all_valid)}/{b} fisheye frames "
           f"without border), torch {torch.__version__} ({torch.get_num_threads()} threads), OpenCV "
-          f"{cv2.__version__} ({cv2.getNumThreads()} threads), {args.repeats} alternating rounds")
+          f"{cv2.__version__} ({cv2.getNumThreads()} threads), {args.repeats} alternating rounds, "
+          f"keep_freed_memory: {kept}")
     print(f"  machine load (1-min average, {os.cpu_count()} CPUs): {load_before[0]:.2f} at start, {load[0]:.2f} "
           f"after the geometry timings")
     print(f"  grids, both directions, tokenadapt.fisheye:           {grid_seconds * 1e3:8.1f} ms")

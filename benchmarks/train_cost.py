@@ -14,12 +14,17 @@ trainer as written does hold them; `finetune-as-is` measures that).
 - memory: each variant in its own subprocess; peak = tensors alive at the step's start (weights,
   teacher, optimizer state, gradients) + the profiler's peak of tensor bytes allocated during one
   steady-state step; ru_maxrss beside it;
-- lean-conv: the same token step with frozen convolutions saving only their weight (the core change
-  this benchmark recommends; prototyped here on the instance, not in tokenadapt/);
+- tokens-full-save: the token step with `TrainConfig(lean_convs=False)`, i.e. autograd's own frozen
+  convolutions, which save their input (the trainer's default saves only the weight, see
+  tokenadapt/recipe/_lean.py);
 - ddp: images/s of the token trainer in 2 gloo processes against 1 process, same per-process batch.
 
-    python benchmarks/train_cost.py                       # everything, ~13 min on 2 busy CPU cores
+    python benchmarks/train_cost.py                       # everything, ~10 min on 2 idle CPU cores
     python benchmarks/train_cost.py --parts time memory   # a subset
+    python benchmarks/train_cost.py --release-memory      # glibc's default malloc (see tokenadapt.runtime)
+
+Like the `tokenadapt` CLI, every process here first calls `tokenadapt.keep_freed_memory()` unless
+`--release-memory` is given.
 """
 
 from __future__ import annotations
@@ -38,7 +43,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -46,58 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from overhead import FLOP_MAPPING, build, machine, profile_forward  # noqa: E402
 
 from tokenadapt.recipe.train import TrainConfig, _Run  # noqa: E402
-
-aten = torch.ops.aten
-
-
-# ---------------------------------------------------------------- lean frozen convolutions (prototype)
-class _FrozenConv(torch.autograd.Function):
-    """A convolution whose weight is frozen: saves only the weight, backward computes grad_input only."""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, stride, padding, dilation, transposed, output_padding, groups):
-        ctx.save_for_backward(weight)
-        ctx.conf = (x.shape, stride, padding, dilation, transposed, output_padding, groups)
-        return torch.convolution(x, weight, bias, stride, padding, dilation, transposed, output_padding, groups)
-
-    @staticmethod
-    def backward(ctx, grad):
-        # grad_input is the adjoint convolution of grad with the weight: a plain forward conv (the fast
-        # kernels), and it never reads the input, so nothing but the weight had to be saved.
-        (weight,) = ctx.saved_tensors
-        shape, stride, padding, dilation, transposed, output_padding, groups = ctx.conf
-        if transposed:
-            return F.conv2d(grad, weight, None, stride, padding, dilation, groups), *([None] * 8)
-        k = weight.shape[-2:]
-        extra = [shape[2 + i] - ((grad.shape[2 + i] - 1) * stride[i] - 2 * padding[i] + dilation[i] * (k[i] - 1) + 1)
-                 for i in range(2)]
-        return F.conv_transpose2d(grad, weight, None, stride, padding, extra, groups, dilation), *([None] * 8)
-
-
-class _LeanConvForward:
-    def __init__(self, conv: nn.Conv2d | nn.ConvTranspose2d) -> None:
-        self.conv = conv
-
-    def __call__(self, x: torch.Tensor, output_size: Any = None) -> torch.Tensor:
-        c = self.conv
-        if c.weight.requires_grad or not (torch.is_grad_enabled() and x.requires_grad):
-            return type(c).forward(c, x) if output_size is None else type(c).forward(c, x, output_size)
-        transposed = isinstance(c, nn.ConvTranspose2d)
-        out_pad = c._output_padding(x, output_size, c.stride, c.padding, c.kernel_size, 2, c.dilation) \
-            if transposed else (0, 0)
-        return _FrozenConv.apply(x, c.weight, c.bias, c.stride, c.padding, c.dilation, transposed, list(out_pad),
-                                 c.groups)
-
-
-def lean_frozen_convs(model: nn.Module) -> int:
-    """Install `_LeanConvForward` on every zero-padded 2-D (transposed) convolution; returns how many."""
-    n = 0
-    for module in model.modules():
-        if type(module) in (nn.Conv2d, nn.ConvTranspose2d) and module.padding_mode == "zeros" \
-                and not isinstance(module.padding, str):
-            object.__setattr__(module, "forward", _LeanConvForward(module))
-            n += 1
-    return n
+from tokenadapt.runtime import keep_freed_memory  # noqa: E402
 
 
 # ---------------------------------------------------------------- runs
@@ -106,13 +59,11 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
 
 
 def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = "da2-s", out_dir: str | None = None) -> _Run:
-    """A `_Run` for `variant` in tokens | lean-conv | finetune | finetune-as-is."""
+    """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is."""
     adapter = build(spec, image_size=size[0])
     method = "finetune" if variant.startswith("finetune") else "tokens"
-    cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8)
+    cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save")
     run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
-    if variant == "lean-conv":
-        lean_frozen_convs(adapter.model)
     run.variant = variant
     return run
 
@@ -191,10 +142,11 @@ def memory_child(variant: str, size: tuple[int, int], batch: int) -> dict[str, A
                                    for v in s.values() if torch.is_tensor(v) and v.dim() > 0)}
 
 
-def memory(variants: list[str], size: tuple[int, int], batch: int) -> list[dict[str, Any]]:
+def memory(variants: list[str], size: tuple[int, int], batch: int, release: bool) -> list[dict[str, Any]]:
     results = []
     for v in variants:
         cmd = [sys.executable, __file__, "--child", v, "--size", f"{size[0]}x{size[1]}", "--batch", str(batch)]
+        cmd += ["--release-memory"] if release else []
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
     return results
@@ -216,9 +168,12 @@ def timing(variants: list[str], size: tuple[int, int], batch: int, rounds: int) 
 
 
 # ---------------------------------------------------------------- DDP
-def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: int, init: str, queue) -> None:
+def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: int, init: str, queue,
+                release: bool) -> None:
     import torch.distributed as dist
 
+    if not release:
+        keep_freed_memory()  # a spawned process starts with glibc's defaults
     torch.set_num_threads(threads)
     if world > 1:
         dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
@@ -242,13 +197,13 @@ def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: in
         dist.destroy_process_group()
 
 
-def ddp_throughput(world: int, threads: int, size, batch: int, steps: int) -> float:
+def ddp_throughput(world: int, threads: int, size, batch: int, steps: int, release: bool) -> float:
     import torch.multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     init = f"file://{tempfile.mktemp(prefix='ta_ddp_')}"
-    procs = [ctx.Process(target=_ddp_worker, args=(r, world, threads, size, batch, steps, init, queue))
+    procs = [ctx.Process(target=_ddp_worker, args=(r, world, threads, size, batch, steps, init, queue, release))
              for r in range(world)]
     for p in procs:
         p.start()
@@ -272,15 +227,17 @@ def main() -> None:
                    choices=["time", "flops", "memory", "ddp"])
     p.add_argument("--ddp-size", default="266x266", help="smaller than --size so the DDP part stays short")
     p.add_argument("--ddp-steps", type=int, default=2)
+    p.add_argument("--release-memory", action="store_true", help="glibc's default malloc (no keep_freed_memory)")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args()
+    kept = False if args.release_memory else keep_freed_memory()
     size = tuple(int(v) for v in args.size.split("x"))
     if args.child:
         print(json.dumps(memory_child(args.child, size, args.batch)))
         return
-    print(f"# machine: {machine()}; load average at start {os.getloadavg()}")
+    print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print(f"# DA-V2-S, {size[0]}x{size[1]}, batch {args.batch}, m=8 on all 12 blocks, fp32")
-    variants = ["tokens", "lean-conv", "finetune"]
+    variants = ["tokens", "tokens-full-save", "finetune"]
     if "time" in args.parts:
         t = timing(variants, size, args.batch, args.rounds)
         base = t["finetune"]
@@ -305,7 +262,7 @@ def main() -> None:
                   f"| {mib(s['total'])} | {mib(conv)} |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "memory" in args.parts:
-        res = memory(variants + ["finetune-as-is"], size, args.batch)
+        res = memory(variants + ["finetune-as-is"], size, args.batch, args.release_memory)
         ft = next(r for r in res if r["variant"] == "finetune")["peak"]
         print("\n| step | held between steps | peak during step | peak total | ratio to finetune | optimizer state "
               "| ru_maxrss |\n|---|---|---|---|---|---|---|")
@@ -320,7 +277,8 @@ def main() -> None:
         print("| processes x threads | images/s | ratio to 1 x 2 |\n|---|---|---|")
         rates = {}
         for world, threads in [(1, 2), (2, 1), (1, 1), (2, 2)]:
-            rates[(world, threads)] = ddp_throughput(world, threads, dsize, args.batch, args.ddp_steps)
+            rates[(world, threads)] = ddp_throughput(world, threads, dsize, args.batch, args.ddp_steps,
+                                                     args.release_memory)
             print(f"| {world} x {threads} | {rates[(world, threads)]:.3f} "
                   f"| {rates[(world, threads)] / rates[(1, 2)]:.3f} |", flush=True)
         print(f"# load average {os.getloadavg()}")

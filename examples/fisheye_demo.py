@@ -96,6 +96,7 @@ def main() -> None:
     parser.add_argument("--out", default="demo_out", help="folder for the figure and the token file")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    ta.keep_freed_memory()  # as the tokenadapt CLI does: CPU steps reuse freed memory (tokenadapt.runtime)
     started = time.perf_counter()
     torch.manual_seed(args.seed)
     out = Path(args.out)

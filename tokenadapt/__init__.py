@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 from .backends import Backend, BlockSpec, register_backend, registered_backends  # noqa: E402
 from .config import TokenSetConfig  # noqa: E402
 from .io import TokenFileError, load_calibration_tokens, read_metadata, read_token_file  # noqa: E402
+from .runtime import keep_freed_memory  # noqa: E402
 from .tokens import CalibrationTokens, add_calibration_tokens, get_calibration_tokens  # noqa: E402
 
 # The recipe and the depth adapters import timm / transformers only when used.
@@ -47,6 +48,7 @@ __all__ = [
     "add_calibration_tokens",
     "evaluate",
     "get_calibration_tokens",
+    "keep_freed_memory",
     "load_calibration_tokens",
     "load_depth_model",
     "predict",

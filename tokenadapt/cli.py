@@ -86,6 +86,12 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None)
 
 
+def _add_memory_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--release-memory", action="store_true",
+                   help="let malloc return freed memory to the OS between steps (default: keep it for reuse, "
+                        "which makes CPU steps ~1.5x faster; see tokenadapt.runtime)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tokenadapt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"tokenadapt {__version__}")
@@ -93,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _eval_parser(sub)
     _predict_parser(sub)
+    for p in sub.choices.values():
+        _add_memory_flag(p)
     return parser
 
 
@@ -156,6 +164,10 @@ def _predict(args: argparse.Namespace) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"train": _train, "eval": _eval, "predict": _predict}
+    if not args.release_memory:
+        from tokenadapt.runtime import keep_freed_memory
+
+        keep_freed_memory()  # before the first large tensor: later blocks reuse the heap (no-op off glibc)
     try:
         handlers[args.command](args)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, NotImplementedError) as err:

@@ -24,18 +24,18 @@ def test_measure_counts_tokens_and_keeps_fused_attention(family):
     assert r["off_same_ops_as_base"]
 
 
-def test_lean_conv_gives_the_same_token_gradients_and_saves_less():
+def test_lean_convs_give_the_same_token_gradients_and_save_less():
     size = (28, 28)
     grads, saved = {}, {}
-    for variant in ("tokens", "lean-conv"):
+    for variant in ("tokens-full-save", "tokens"):
         run = train_cost.make_run(variant, size, 2, spec=TINY["da"])
         x = train_cost.images(2, size)
         saved[variant] = train_cost.saved_bytes(run, x)["total"]
         run.optimizer.zero_grad(set_to_none=True)
         run.loss(x).backward()
         grads[variant] = run.params[0].grad.clone()
-    torch.testing.assert_close(grads["lean-conv"], grads["tokens"], rtol=1e-4, atol=1e-7)
-    assert saved["lean-conv"] < saved["tokens"]
+    torch.testing.assert_close(grads["tokens"], grads["tokens-full-save"], rtol=1e-4, atol=1e-7)
+    assert saved["tokens"] < saved["tokens-full-save"]
 
 
 def test_step_flops_finetune_backward_does_weight_gradients():

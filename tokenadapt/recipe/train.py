@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
 from tokenadapt.models.base import DepthAdapter, as_adapter
 from tokenadapt.recipe._io import atomic_write, save_json
+from tokenadapt.recipe._lean import lean_frozen_convs, restore_convs
 from tokenadapt.recipe.loss import LOSSES, masked_loss
 from tokenadapt.tokens import add_calibration_tokens, get_calibration_tokens
 
@@ -69,6 +70,7 @@ class TrainConfig:
     fov_range: tuple[float, float] = (120.0, 200.0)
     fit: Literal["fill", "fit"] = "fill"
     amp: Literal["none", "bf16", "fp16"] = "none"
+    lean_convs: bool = True  # tokens: frozen convolutions save only their weight (same gradients, less memory)
     num_workers: int = 0
     log_every: int = 10
     checkpoint_every: int = 200
@@ -133,11 +135,13 @@ class _Run:
                     name=cfg.set_name, blocks=adapter.blocks, init_std=cfg.init_std, generator=gen,
                 )
             tokens.use(cfg.set_name)
+            # Removed again by close(): the user's model leaves training as it came, plus tokens.
+            self.lean = lean_frozen_convs(self.model) if cfg.lean_convs else []
             self.tokens = tokens
             self.params = tokens.parameters_of(cfg.set_name)
             self.teacher = None
         else:
-            self.tokens = None
+            self.tokens, self.lean = None, []
             # The teacher must stay the original model while the student's weights move.
             self.teacher = copy.deepcopy(adapter)
             self.teacher.model.requires_grad_(False).eval()
@@ -150,6 +154,11 @@ class _Run:
         self.epoch, self.position = 0, 0  # position: batches of this epoch already used
         self.history: list[dict[str, float]] = []
         self.order = self._epoch_order()
+
+    def close(self) -> None:
+        """Undo what the run installed on the model (lean convolutions); the tokens stay."""
+        restore_convs(self.lean)
+        self.lean = []
 
     # ---------------------------------------------------------------- data
     def _epoch_order(self) -> list[int]:
@@ -377,6 +386,13 @@ def train_tokens(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run = _Run(adapter, data, cfg, out)
+    try:
+        return _train(run, data, cfg, out, resume, progress)
+    finally:
+        run.close()
+
+
+def _train(run: _Run, data: Dataset, cfg: TrainConfig, out: Path, resume: bool, progress: bool) -> TrainResult:
     if resume:
         if not run.checkpoint_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {run.checkpoint_path}; start without --resume")
