@@ -189,12 +189,14 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=8, help="interleaved rounds (one forward per variant each)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--release-memory", action="store_true", help="glibc's default malloc (no keep_freed_memory)")
     args = p.parse_args()
+    kept = False if args.release_memory else ta.keep_freed_memory()  # as the CLI: fewer page faults, less noise
     if args.threads:
         torch.set_num_threads(args.threads)
     models = list(MODELS) if args.all else args.models
     sizes = PAPER_SIZES if args.all else [tuple(int(v) for v in s.split("x")) for s in args.sizes]
-    print(f"# machine: {machine()}; load average at start {os.getloadavg()}")
+    print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print("| model | size (tokens N) | FLOP ratio on/base | wall on/base (IQR) | wall off/base (IQR) | "
           "CPU-time on/base (IQR) | CPU-time off/base (IQR) | "
           "median s base/off/on | token bytes (= L·M·F·4) | params +% | peak fwd memory +bytes (+%) | "
