@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from tokenadapt import keep_freed_memory
-from tokenadapt.fisheye import Pinhole, WarpGrid, sample_fisheye_cameras
+from tokenadapt.fisheye import Pinhole, WarpGrid, pixel_grid, pixel_rays, sample_fisheye_cameras
 
 
 def timed(fn, repeats):
@@ -157,6 +157,9 @@ def main():
     gmed, grounds = interleaved({"torch": torch_grids, "cv2": lambda: cv2_maps(src, cams)},
                                 max(3, args.repeats // 4))
     grid_seconds = gmed["torch"]
+    pixels = pixel_grid(s, s).expand(b, s, s, 2)
+    rmed, rrounds = interleaved({"table": lambda: pixel_rays(cams), "per-pixel": lambda: cams.unproject(pixels)},
+                                max(3, args.repeats // 4))
     load = os.getloadavg()
     print(f"tokenadapt.fisheye benchmark: batch {b}, {s}x{s}, fit={args.fit!r} ({sum(all_valid)}/{b} fisheye frames "
           f"without border), torch {torch.__version__} ({torch.get_num_threads()} threads), OpenCV "
@@ -167,6 +170,9 @@ def main():
     print(f"  grids, both directions, tokenadapt.fisheye:           {grid_seconds * 1e3:8.1f} ms")
     print(f"  maps, both directions, cv2.fisheye:                   {gmed['cv2'] * 1e3:8.1f} ms")
     print(f"  grids / cv2 maps:                                     {ratio(grounds, 'torch', 'cv2'):8.2f}x")
+    print(f"  pixel_rays of the 16 fisheye cameras (1-D table):     {rmed['table'] * 1e3:8.1f} ms")
+    print(f"  the same by per-pixel unproject (Newton):             {rmed['per-pixel'] * 1e3:8.1f} ms")
+    print(f"  table / per-pixel:                                    {ratio(rrounds, 'table', 'per-pixel'):8.2f}x")
     print(f"  synthesis + undo, torch grid_sample:                  {t_torch * 1e3:8.1f} ms")
     print(f"  synthesis + undo, cv2.remap loop (maps given):        {t_cv2 * 1e3:8.1f} ms")
     print(f"  torch / cv2.remap:                                    {ratio(rounds, 'torch', 'cv2'):8.2f}x")

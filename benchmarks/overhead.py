@@ -163,7 +163,19 @@ def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: 
             ratios = [a / b for a, b in zip(series[k], series["base"])]
             q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
             out[f"{clock}{k}_ratio"] = (statistics.median(ratios), q[0], q[2])
+            out[f"{clock}{k}_ci"] = median_ci(ratios)
     return out
+
+
+def median_ci(xs: list[float]) -> tuple[float, float]:
+    """A distribution-free 95% confidence interval of the median: order statistics n/2 -+ 0.98 sqrt(n).
+
+    Needs ~10 rounds to mean anything; with fewer it spans the whole sample.
+    """
+    xs, n = sorted(xs), len(xs)
+    half = 0.98 * n ** 0.5
+    lo, hi = max(0, int(n / 2 - half)), min(n - 1, int(-(-(n / 2 + half) // 1)))
+    return xs[lo], xs[hi]
 
 
 def machine() -> str:
@@ -198,10 +210,10 @@ def main() -> None:
     sizes = PAPER_SIZES if args.all else [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print("| model | size (tokens N) | FLOP ratio on/base | wall on/base (IQR) | wall off/base (IQR) | "
-          "CPU-time on/base (IQR) | CPU-time off/base (IQR) | "
+          "CPU-time on/base (IQR) | CPU-time off/base (IQR) | 95% CI of the median, wall on/base; off/base | "
           "median s base/off/on | token bytes (= L·M·F·4) | params +% | peak fwd memory +bytes (+%) | "
           "fused SDPA calls base/off/on | off ops == base ops |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in models:
         for size in sizes:
             adapter = build(name)
@@ -217,7 +229,8 @@ def main() -> None:
             total_base = r["peak"]["base"] + r["params"]["base"]
             iqr = " | ".join(f"{pct(q[0])} ({pct(q[1])}..{pct(q[2])})" for q in
                              (r["on_ratio"], r["off_ratio"], r["cpu_on_ratio"], r["cpu_off_ratio"]))
-            print(f"| {name} | {size[0]}x{size[1]} ({n}) | {pct(r['flops']['on'] / r['flops']['base'])} | {iqr} "
+            ci = "; ".join(f"{pct(r[k][0])}..{pct(r[k][1])}" for k in ("on_ci", "off_ci"))
+            print(f"| {name} | {size[0]}x{size[1]} ({n}) | {pct(r['flops']['on'] / r['flops']['base'])} | {iqr} | {ci} "
                   f"| {med} | {tok} ({'=' if tok == expect else '!='} {expect}) "
                   f"| {100 * tok / r['params']['base']:.3f}% "
                   f"| {dpeak + tok:+d} ({100 * (dpeak + tok) / total_base:.3f}% of params+activations) "

@@ -58,9 +58,12 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
     return torch.rand(batch, 3, *size, generator=torch.Generator().manual_seed(seed))  # (B, 3, H, W)
 
 
-def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = "da2-s", out_dir: str | None = None) -> _Run:
+SPEC: Any = "da2-s"  # the model every part builds (--model); DDP always uses da2-s
+
+
+def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None) -> _Run:
     """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is."""
-    adapter = build(spec, image_size=size[0])
+    adapter = build(spec or SPEC, image_size=size[0])
     method = "finetune" if variant.startswith("finetune") else "tokens"
     cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save")
     run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
@@ -147,6 +150,7 @@ def memory(variants: list[str], size: tuple[int, int], batch: int, release: bool
     for v in variants:
         cmd = [sys.executable, __file__, "--child", v, "--size", f"{size[0]}x{size[1]}", "--batch", str(batch)]
         cmd += ["--release-memory"] if release else []
+        cmd += ["--model", SPEC]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
     return results
@@ -165,6 +169,38 @@ def timing(variants: list[str], size: tuple[int, int], batch: int, rounds: int) 
             step(runs[v], x)
             times[v].append(time.perf_counter() - t)
     return times
+
+
+def phases(variants: list[str], size: tuple[int, int], batch: int, rounds: int) -> dict[str, dict[str, float]]:
+    """Median seconds of each phase of a step: teacher forward, student forward, the rest of the loss
+    (camera draw, warps, loss), backward, optimizer step. Forward hooks on the models time the two
+    forwards; steps interleaved as in `timing`."""
+    runs = {v: make_run(v, size, batch) for v in variants}
+    x = images(batch, size)
+    marks: list[float] = []
+    for run in runs.values():
+        for m in [run.model] + ([run.teacher.model] if run.teacher is not None else []):
+            m.register_forward_pre_hook(lambda *_: marks.append(time.perf_counter()))
+            m.register_forward_hook(lambda *_: marks.append(time.perf_counter()))
+        step(run, x)  # warm-up
+    out: dict[str, dict[str, list[float]]] = {v: defaultdict(list) for v in variants}
+    for r in range(rounds):
+        for v in variants[r % len(variants):] + variants[:r % len(variants)]:
+            run, marks[:] = runs[v], []
+            run.optimizer.zero_grad(set_to_none=True)
+            t0 = time.perf_counter()
+            loss = run.loss(x)
+            t1 = time.perf_counter()
+            loss.backward()
+            t2 = time.perf_counter()
+            run.optimizer.step()
+            t3 = time.perf_counter()
+            teacher, student = marks[1] - marks[0], marks[3] - marks[2]  # teacher runs first in `loss`
+            for k, val in (("teacher forward", teacher), ("student forward", student),
+                           ("cameras, warps, loss", t1 - t0 - teacher - student), ("backward", t2 - t1),
+                           ("optimizer", t3 - t2), ("step", t3 - t0)):
+                out[v][k].append(val)
+    return {v: {k: statistics.median(ts) for k, ts in d.items()} for v, d in out.items()}
 
 
 # ---------------------------------------------------------------- DDP
@@ -223,20 +259,23 @@ def main() -> None:
     p.add_argument("--size", default="518x518")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--rounds", type=int, default=3, help="interleaved timed steps per variant")
-    p.add_argument("--parts", nargs="+", default=["time", "flops", "memory", "ddp"],
-                   choices=["time", "flops", "memory", "ddp"])
+    p.add_argument("--parts", nargs="+", default=["time", "phases", "flops", "memory", "ddp"],
+                   choices=["time", "phases", "flops", "memory", "ddp"])
+    p.add_argument("--model", default="da2-s", help="an overhead.MODELS name (da2-s, da2-b, da2-l, dpt-l)")
     p.add_argument("--ddp-size", default="266x266", help="smaller than --size so the DDP part stays short")
     p.add_argument("--ddp-steps", type=int, default=2)
     p.add_argument("--release-memory", action="store_true", help="glibc's default malloc (no keep_freed_memory)")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args()
     kept = False if args.release_memory else keep_freed_memory()
+    global SPEC
+    SPEC = args.model
     size = tuple(int(v) for v in args.size.split("x"))
     if args.child:
         print(json.dumps(memory_child(args.child, size, args.batch)))
         return
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
-    print(f"# DA-V2-S, {size[0]}x{size[1]}, batch {args.batch}, m=8 on all 12 blocks, fp32")
+    print(f"# {SPEC}, {size[0]}x{size[1]}, batch {args.batch}, m=8 on every block, fp32")
     variants = ["tokens", "tokens-full-save", "finetune"]
     if "time" in args.parts:
         t = timing(variants, size, args.batch, args.rounds)
@@ -245,6 +284,13 @@ def main() -> None:
         for v in variants:
             ratio = statistics.median(a / b for a, b in zip(t[v], base))
             print(f"| {v} | {statistics.median(t[v]):.2f} | {ratio:.3f} | {', '.join(f'{s:.2f}' for s in t[v])} |")
+        print(f"# load average {os.getloadavg()}", flush=True)
+    if "phases" in args.parts:
+        ph = phases(variants, size, args.batch, args.rounds)
+        names = list(next(iter(ph.values())))
+        print("\n| phase (median s) | " + " | ".join(variants) + " |\n|---|" + "---|" * len(variants))
+        for k in names:
+            print(f"| {k} | " + " | ".join(f"{ph[v][k]:.3f}" for v in variants) + " |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "flops" in args.parts:
         print("\n| step | forward GFLOP | backward GFLOP | step GFLOP | ratio to finetune | saved for backward |"

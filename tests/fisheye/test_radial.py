@@ -9,14 +9,15 @@ from tokenadapt.fisheye import (
     UnifiedCamera,
     sample_fisheye_cameras,
 )
-from tokenadapt.fisheye.camera import pixel_rays
-from tokenadapt.fisheye.radial import radial_grid
+from tokenadapt.fisheye.camera import pixel_grid, pixel_rays
+from tokenadapt.fisheye.radial import radial_grid, radial_rays
 
 _SRC = Pinhole(120.0, 120.0, 79.5, 59.5, 160, 120)
 
 
 def _per_pixel(src, dst):
-    rays, valid = pixel_rays(dst)
+    grid = pixel_grid(dst.width, dst.height, dtype=dst.dtype)
+    rays, valid = dst.unproject(grid.expand(dst.batch_shape + grid.shape))  # not pixel_rays: that is a table too
     if src.batch_shape and not dst.batch_shape:
         rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
     pixels, in_model = src.project(rays)
@@ -62,3 +63,34 @@ def test_declines_cameras_that_need_gradients():
     fx = torch.tensor(100.0, requires_grad=True)
     fish = KannalaBrandt(fx, 100.0, 79.5, 59.5, 0.0, 0.0, 0.0, 0.0, 160, 120)
     assert radial_grid(_SRC, fish) is None
+
+
+RAY_CAMERAS = {
+    "paper_fill": lambda: sample_fisheye_cameras(3, _SRC, torch.Generator().manual_seed(0)),
+    "fov_220": lambda: sample_fisheye_cameras(3, _SRC, torch.Generator().manual_seed(1), kind="fov",
+                                              fov_range=(180.0, 220.0)),
+    "unified_xi_gt_1": lambda: UnifiedCamera.from_fov(190.0, 140, 110, xi=1.3),
+    "pinhole_off_centre": lambda: Pinhole(150.0, 160.0, 70.2, 50.9, 150, 110),
+    "kb_off_centre": lambda: KannalaBrandt(100.0, 95.0, 80.3, 61.7, -0.05, 0.01, 0.0, 0.0, 170, 130),
+}
+
+
+@pytest.mark.parametrize("name", list(RAY_CAMERAS))
+def test_pixel_rays_table_matches_unproject_in_float64(name):
+    cam = RAY_CAMERAS[name]().to(dtype=torch.float64)
+    rays, valid = radial_rays(cam)
+    grid = pixel_grid(cam.width, cam.height, dtype=torch.float64)
+    ref, ref_valid = cam.unproject(grid.expand(cam.batch_shape + grid.shape))
+    assert torch.equal(valid, ref_valid) and valid.any()
+    assert (rays - ref)[valid].abs().max() * max(cam.fx.max(), cam.fy.max()) < 1e-7  # in pixels
+    assert torch.isfinite(rays).all() and torch.equal(rays[~valid], torch.tensor([0.0, 0.0, 1.0]).expand_as(rays[~valid]))
+    assert torch.equal(pixel_rays(cam)[0], rays)  # pixel_rays takes the table
+
+
+def test_pixel_rays_keep_the_per_pixel_path_for_cameras_with_gradients():
+    fx = torch.tensor(100.0, dtype=torch.float64, requires_grad=True)
+    fish = KannalaBrandt(fx, 100.0, 7.5, 5.5, -0.05, 0.0, 0.0, 0.0, 16, 12)
+    assert radial_rays(fish) is None
+    rays, valid = pixel_rays(fish)
+    rays[valid][..., 0].sum().backward()
+    assert fx.grad is not None and torch.isfinite(fx.grad)

@@ -111,3 +111,20 @@ def test_errors():
         fisheye_to_perspective(torch.rand(1, 16, 20), dst, src, valid=torch.ones(1, 16, 20))
     with pytest.raises(TypeError, match="Camera"):
         WarpGrid(src, "fisheye")
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest", "masked_bilinear"])
+def test_invalid_pixels_get_fill_and_borders_replicate(mode):
+    src = Pinhole.from_fov(70.0, 40, 30)
+    fit = sample_fisheye_cameras(2, src, torch.Generator().manual_seed(3), fit="fit")  # an empty border
+    warp = WarpGrid(src, fit)
+    x = 1 + torch.rand(2, 2, 30, 40)
+    for fill in (0.0, -7.0):
+        out, valid = warp.apply(x, mode, fill=fill)
+        assert (~valid).any() and torch.all(out[:, :, ~valid[0]][0] == fill)
+        assert torch.all(out[valid[:, None].expand_as(out)] >= 1)  # valid pixels read real values only
+    # Between the outer pixel centres and the image edge the border value is replicated (cv2 BORDER_REPLICATE).
+    src, edge = Pinhole(40.0, 40.0, 19.5, 14.5, 40, 30), Pinhole(40.0, 40.0, 19.5 + 0.4, 14.5, 40, 30)
+    out, valid = WarpGrid(src, edge).apply(x, "bilinear")  # shifted 0.4 px: the first column reads u = -0.4
+    assert valid[:, :, 0].all()
+    torch.testing.assert_close(out[..., 0], x[..., 0], rtol=1e-5, atol=1e-5)

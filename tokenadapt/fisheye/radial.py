@@ -23,6 +23,9 @@ once per distinct pair (a quarter of the image for a centred principal point) an
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import torch
 
 from tokenadapt.fisheye.camera import Camera
@@ -32,7 +35,8 @@ _GRAIN = 32768
 _TOL_PX = 1e-8  # an interval whose midpoint is off by more than this (pixels) is computed exactly
 
 
-def radial_grid(src: Camera, dst: Camera, normalized: bool = False) -> tuple[torch.Tensor, torch.Tensor] | None:
+def radial_grid(src: Camera, dst: Camera, normalized: bool = False, bounded: bool = True
+                ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Source pixels ``(B?, H, W, 2)`` for every ``dst`` pixel centre and whether each has a ray the
     source images, before the image-bounds check; ``None`` where the fast path does not apply.
 
@@ -40,7 +44,53 @@ def radial_grid(src: Camera, dst: Camera, normalized: bool = False) -> tuple[tor
     without a ray are NaN. With ``normalized`` the coordinates come as ``grid_sample``'s
     (``align_corners=False``), ``(2 p + 1) / size - 1``, from the same single pass per coordinate, and
     the mask is ``None``: the NaNs are the only record (one full-size pass fewer for ``WarpGrid``).
+    ``bounded=False`` drops the shortcut that rules out pixels past the source image's corner (for a
+    virtual ``src`` whose image size means nothing, as in ``radial_rays``).
     """
+    qt = _quarter_ratio(src, dst, bounded)
+    if qt is None:
+        return None
+    b, batch, out_dtype, ps, mx, my, device = qt.b, qt.batch, qt.out_dtype, qt.ps, qt.mx, qt.my, dst.device
+    # Back to every pixel: m_src = m_dst * R, then pixels, in the output dtype (R itself is float64-exact).
+    # The two coordinates are planes of one (B, 2, H, W) tensor, so every full-size op runs contiguous.
+    r = qt.expand(qt.r.to(out_dtype), dst.height)  # (B, H, W)
+    cx, cy, fx, fy = ps["cx"], ps["cy"], ps["fx"], ps["fy"]
+    if normalized:  # fold (2 p + 1) / size - 1 into the affine map from m_src to pixels
+        cx, fx = (2 * cx + 1) / src.width - 1, 2 * fx / src.width
+        cy, fy = (2 * cy + 1) / src.height - 1, 2 * fy / src.height
+    planes = torch.empty(b, 2, dst.height, dst.width, dtype=out_dtype, device=device)
+    torch.addcmul(cx[:, :, None].to(out_dtype), (fx * mx)[:, None, :].to(out_dtype), r, out=planes[:, 0])
+    torch.addcmul(cy[:, :, None].to(out_dtype), (fy * my)[:, :, None].to(out_dtype), r, out=planes[:, 1])
+    pixels = planes.permute(0, 2, 3, 1)  # (B, H, W, 2)
+    if normalized:
+        return (pixels, None) if batch else (pixels[0], None)
+    ok = ~r.isnan()  # r is finite wherever ok_q is (bad intervals were computed exactly)
+    return (pixels, ok) if batch else (pixels[0], ok[0])
+
+
+class _Quarter(NamedTuple):
+    """``R(s)`` per distinct ``(|m_y|, |m_x|)`` of the destination's pixels, and how to spread it to all."""
+
+    r: torch.Tensor  # (B, Uy, Ux) float64, NaN where the pixel has no valid ray
+    s: torch.Tensor  # (B, Uy, Ux) float64: |m|^2 of each entry
+    iy: torch.Tensor  # (B, H): row of each destination row in the table
+    ix: torch.Tensor  # (B, W)
+    mx: torch.Tensor  # (B, W) float64: normalized x of each destination column
+    my: torch.Tensor  # (B, H)
+    ps: dict  # the source's parameters, float64 (B, 1) each
+    b: int
+    batch: tuple
+    out_dtype: torch.dtype
+
+    def expand(self, table: torch.Tensor, height: int) -> torch.Tensor:
+        """A ``(B, Uy, Ux)`` table to every pixel, ``(B, H, W)``: two gathers, the first a quarter's size."""
+        rows = self.iy[:, :, None].expand(-1, -1, table.shape[-1])
+        cols = self.ix[:, None, :].expand(-1, height, -1)
+        return table.gather(1, rows).gather(2, cols)
+
+
+def _quarter_ratio(src: Camera, dst: Camera, bounded: bool) -> _Quarter | None:
+    """The table work of ``radial_grid``, up to (not including) the per-pixel expansion."""
     cams = (src, dst)
     if not all(getattr(c, "radial", False) for c in cams):
         return None
@@ -70,7 +120,8 @@ def radial_grid(src: Camera, dst: Camera, normalized: bool = False) -> tuple[tor
     # wait on a second one (on a loaded machine that wait costs more than the op).
     step = max(1, _GRAIN // len(k))
     parts = [_exact_ratio(_pick(s64, j, step), _pick(d64, j, step), {n: t[j:j + step] for n, t in ps.items()},
-                          {n: t[j:j + step] for n, t in pd.items()}, (k * h[j:j + step]).clamp_min(1e-300))
+                          {n: t[j:j + step] for n, t in pd.items()}, (k * h[j:j + step]).clamp_min(1e-300),
+                          bounded=bounded)
              for j in range(0, b, step)]
     ratio, alive = torch.cat([r for r, _ in parts]), torch.cat([a for _, a in parts])  # (B, 2N+3)
     nodes, mids = ratio[:, 0::2].clone(), ratio[:, 1:-1:2]  # (B, N+2), (B, N+1)
@@ -109,27 +160,49 @@ def radial_grid(src: Camera, dst: Camera, normalized: bool = False) -> tuple[tor
         ok_q.view(-1)[mixed] = is_good
         bad = mixed[~is_good & ~dead.reshape(-1)[at]]
         if len(bad):
-            r_bad, ok_bad = _exact_ratio(s64, d64, ps, pd, s_q.view(b, -1), bad)
+            r_bad, ok_bad = _exact_ratio(s64, d64, ps, pd, s_q.view(b, -1), bad, bounded=bounded)
             r_q.view(-1)[bad], ok_q.view(-1)[bad] = r_bad, ok_bad
 
-    # Back to every pixel: m_src = m_dst * R, then pixels, in the output dtype (R itself is float64-exact).
-    # The two coordinates are planes of one (B, 2, H, W) tensor, so every full-size op runs contiguous.
-    # Invalid entries carry NaN through the one gather, so validity needs no second full-size gather.
-    r_q = r_q.masked_fill_(~ok_q, float("nan")).to(out_dtype)
-    rows, cols = iy[:, :, None].expand(-1, -1, r_q.shape[-1]), ix[:, None, :].expand(-1, dst.height, -1)
-    r = r_q.gather(1, rows).gather(2, cols)  # (B, H, W)
-    cx, cy, fx, fy = ps["cx"], ps["cy"], ps["fx"], ps["fy"]
-    if normalized:  # fold (2 p + 1) / size - 1 into the affine map from m_src to pixels
-        cx, fx = (2 * cx + 1) / src.width - 1, 2 * fx / src.width
-        cy, fy = (2 * cy + 1) / src.height - 1, 2 * fy / src.height
-    planes = torch.empty(b, 2, dst.height, dst.width, dtype=out_dtype, device=device)
-    torch.addcmul(cx[:, :, None].to(out_dtype), (fx * mx)[:, None, :].to(out_dtype), r, out=planes[:, 0])
-    torch.addcmul(cy[:, :, None].to(out_dtype), (fy * my)[:, :, None].to(out_dtype), r, out=planes[:, 1])
-    pixels = planes.permute(0, 2, 3, 1)  # (B, H, W, 2)
-    if normalized:
-        return (pixels, None) if batch else (pixels[0], None)
-    ok = ~r.isnan()  # r is finite wherever ok_q is (bad intervals were computed exactly)
-    return (pixels, ok) if batch else (pixels[0], ok[0])
+    # Invalid entries carry NaN through the gathers, so validity needs no second full-size gather.
+    r_q = r_q.masked_fill_(~ok_q, float("nan"))
+    return _Quarter(r_q, s_q, iy, ix, mx, my, ps, b, batch, out_dtype)
+
+
+def radial_rays(camera: Camera) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Unit rays ``(B?, H, W, 3)`` through every pixel centre of a radial camera, and ``(B?, H, W)`` validity,
+    from the 1-D table (no per-pixel inverse); ``None`` where the fast path does not apply.
+
+    Within ~1e-8 px / f of ``camera.unproject`` (the table's tolerance). The table is the warp to a
+    virtual equidistant camera, whose normalized coordinate is ``theta * m / |m|``: the ray's angle and
+    azimuth. Rays of invalid pixels are ``(0, 0, 1)``, finite so that masked arithmetic on them keeps
+    finite gradients.
+    """
+    from tokenadapt.fisheye.kannala_brandt import KannalaBrandt  # kannala_brandt imports camera, as we do
+
+    if not getattr(camera, "radial", False):
+        return None
+    if any(p.requires_grad for p in camera.params().values()):
+        return None
+    # The virtual camera's focal length is the real one's, so the table's tolerance (in its pixels) is the
+    # same fraction of a real pixel; float64 through the sines (float32 angles cost ~1e-4 px at 518 px).
+    f = max(float(camera.params()[n].max()) for n in ("fx", "fy"))
+    unit = KannalaBrandt(f, f, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1, 1, max_theta=math.pi)  # rho = f * theta
+    unit = unit.to(dtype=torch.float64, device=camera.device)
+    qt = _quarter_ratio(unit, camera, bounded=False)
+    if qt is None:
+        return None
+    # Per table entry, float64: R = theta / rho (the table's ratio is in normalized units, so f cancels),
+    # and the ray is (m sin(theta) / rho, cos(theta)). On the quarter table, so the sines run on a quarter
+    # of the pixels; sin(theta) / rho = sinc(theta / pi) R is safe at rho = 0.
+    ratio = qt.r
+    theta = ratio * qt.s.sqrt()
+    side = (torch.sinc(theta / math.pi) * ratio).to(camera.dtype)  # NaN where invalid
+    side, cos = qt.expand(side, camera.height), qt.expand(torch.cos(theta).to(camera.dtype), camera.height)
+    valid = ~side.isnan()
+    rays = torch.stack([side * qt.mx[:, None, :].to(camera.dtype), side * qt.my[:, :, None].to(camera.dtype), cos], -1)
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=rays.dtype, device=rays.device)
+    rays = torch.where(valid[..., None], rays, axis)  # (B, H, W, 3)
+    return (rays, valid) if qt.batch else (rays[0], valid[0])
 
 
 def _pick(cam: Camera, start: int, size: int) -> Camera:
@@ -151,7 +224,8 @@ def _distinct_abs(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _exact_ratio(src: Camera, dst: Camera, ps: dict[str, torch.Tensor], pd: dict[str, torch.Tensor],
-                 s: torch.Tensor, where: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 s: torch.Tensor, where: torch.Tensor | None = None, bounded: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``R(s)`` and validity through the cameras' own maps at ``s`` ``(B, n)``, or only at its entries
     with flat indices ``where`` ``(M,)`` (sorted), returned as ``(M,)``.
 
@@ -178,7 +252,7 @@ def _exact_ratio(src: Camera, dst: Camera, ps: dict[str, torch.Tensor], pd: dict
     # Past the source image's corner radius every pixel is off the source image (rho_s is monotone).
     corner = torch.hypot(torch.maximum(ps["cx"] + 0.5, src.width - 0.5 - ps["cx"]) / ps["fx"],
                          torch.maximum(ps["cy"] + 0.5, src.height - 0.5 - ps["cy"]) / ps["fy"])
-    alive = ok_d & ok_s & (rho_s <= corner * (1 + 1e-9))
+    alive = ok_d & ok_s & (rho_s <= corner * (1 + 1e-9)) if bounded else ok_d & ok_s
     if where is None:
         return ratio, alive
     return ratio[row, slot], alive[row, slot]
