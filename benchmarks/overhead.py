@@ -164,6 +164,8 @@ def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: 
             q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
             out[f"{clock}{k}_ratio"] = (statistics.median(ratios), q[0], q[2])
             out[f"{clock}{k}_ci"] = median_ci(ratios)
+            # Noise only ever adds time, so the fastest of many runs is a steadier estimate than the median.
+            out[f"{clock}{k}_min_ratio"] = min(series[k]) / min(series["base"])
     return out
 
 
@@ -211,9 +213,10 @@ def main() -> None:
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print("| model | size (tokens N) | FLOP ratio on/base | wall on/base (IQR) | wall off/base (IQR) | "
           "CPU-time on/base (IQR) | CPU-time off/base (IQR) | 95% CI of the median, wall on/base; off/base | "
+          "fastest on/base; off/base | "
           "median s base/off/on | token bytes (= L·M·F·4) | params +% | peak fwd memory +bytes (+%) | "
           "fused SDPA calls base/off/on | off ops == base ops |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in models:
         for size in sizes:
             adapter = build(name)
@@ -230,6 +233,7 @@ def main() -> None:
             iqr = " | ".join(f"{pct(q[0])} ({pct(q[1])}..{pct(q[2])})" for q in
                              (r["on_ratio"], r["off_ratio"], r["cpu_on_ratio"], r["cpu_off_ratio"]))
             ci = "; ".join(f"{pct(r[k][0])}..{pct(r[k][1])}" for k in ("on_ci", "off_ci"))
+            ci += f" | {pct(r['on_min_ratio'])}; {pct(r['off_min_ratio'])}"
             print(f"| {name} | {size[0]}x{size[1]} ({n}) | {pct(r['flops']['on'] / r['flops']['base'])} | {iqr} | {ci} "
                   f"| {med} | {tok} ({'=' if tok == expect else '!='} {expect}) "
                   f"| {100 * tok / r['params']['base']:.3f}% "

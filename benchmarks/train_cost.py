@@ -62,10 +62,12 @@ SPEC: Any = "da2-s"  # the model every part builds (--model); DDP always uses da
 
 
 def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None) -> _Run:
-    """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is."""
+    """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
+    finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up)."""
     adapter = build(spec or SPEC, image_size=size[0])
     method = "finetune" if variant.startswith("finetune") else "tokens"
-    cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save")
+    cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save",
+                      teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0)
     run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
     run.variant = variant
     return run
@@ -195,7 +197,11 @@ def phases(variants: list[str], size: tuple[int, int], batch: int, rounds: int) 
             t2 = time.perf_counter()
             run.optimizer.step()
             t3 = time.perf_counter()
-            teacher, student = marks[1] - marks[0], marks[3] - marks[2]  # teacher runs first in `loss`
+            # The teacher runs first in `loss`; with a warm cache it does not run at all.
+            if len(marks) == 4:
+                teacher, student = marks[1] - marks[0], marks[3] - marks[2]
+            else:
+                teacher, student = 0.0, marks[1] - marks[0]
             for k, val in (("teacher forward", teacher), ("student forward", student),
                            ("cameras, warps, loss", t1 - t0 - teacher - student), ("backward", t2 - t1),
                            ("optimizer", t3 - t2), ("step", t3 - t0)):
@@ -261,6 +267,9 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3, help="interleaved timed steps per variant")
     p.add_argument("--parts", nargs="+", default=["time", "phases", "flops", "memory", "ddp"],
                    choices=["time", "phases", "flops", "memory", "ddp"])
+    p.add_argument("--variants", nargs="+", default=None,
+                   help="time/phases only these (default: tokens tokens-full-save finetune tokens-cached "
+                        "finetune-cached)")
     p.add_argument("--model", default="da2-s", help="an overhead.MODELS name (da2-s, da2-b, da2-l, dpt-l)")
     p.add_argument("--ddp-size", default="266x266", help="smaller than --size so the DDP part stays short")
     p.add_argument("--ddp-steps", type=int, default=2)
@@ -277,20 +286,23 @@ def main() -> None:
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print(f"# {SPEC}, {size[0]}x{size[1]}, batch {args.batch}, m=8 on every block, fp32")
     variants = ["tokens", "tokens-full-save", "finetune"]
+    timed = args.variants or variants + ["tokens-cached", "finetune-cached"]
+    if "finetune" not in timed:
+        timed = timed + ["finetune"]  # the reference of every ratio
     if "time" in args.parts:
-        t = timing(variants, size, args.batch, args.rounds)
+        t = timing(timed, size, args.batch, args.rounds)
         base = t["finetune"]
         print("\n| step | median s | ratio to finetune (paired median) | all s |\n|---|---|---|---|")
-        for v in variants:
+        for v in timed:
             ratio = statistics.median(a / b for a, b in zip(t[v], base))
             print(f"| {v} | {statistics.median(t[v]):.2f} | {ratio:.3f} | {', '.join(f'{s:.2f}' for s in t[v])} |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "phases" in args.parts:
-        ph = phases(variants, size, args.batch, args.rounds)
+        ph = phases(timed, size, args.batch, args.rounds)
         names = list(next(iter(ph.values())))
-        print("\n| phase (median s) | " + " | ".join(variants) + " |\n|---|" + "---|" * len(variants))
+        print("\n| phase (median s) | " + " | ".join(timed) + " |\n|---|" + "---|" * len(timed))
         for k in names:
-            print(f"| {k} | " + " | ".join(f"{ph[v][k]:.3f}" for v in variants) + " |")
+            print(f"| {k} | " + " | ".join(f"{ph[v][k]:.3f}" for v in timed) + " |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "flops" in args.parts:
         print("\n| step | forward GFLOP | backward GFLOP | step GFLOP | ratio to finetune | saved for backward |"

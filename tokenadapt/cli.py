@@ -52,6 +52,9 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-kind", choices=["paper", "fov"], default="paper")
     p.add_argument("--fov-range", type=float, nargs=2, default=(120.0, 200.0), metavar=("LOW", "HIGH"))
     p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none")
+    p.add_argument("--teacher-cache-gb", type=float, default=0.0,
+                   help="keep the teacher's predictions between epochs, up to this many GiB per process "
+                        "(1 MiB per 518x518 image; skips the teacher forward from the 2nd epoch on)")
     p.add_argument("--workers", type=int, default=2, help="data loading processes")
     p.add_argument("--checkpoint-every", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
@@ -89,7 +92,7 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
 def _add_memory_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--release-memory", action="store_true",
                    help="let malloc return freed memory to the OS between steps (default: keep it for reuse, "
-                        "which makes CPU steps ~1.5x faster; see tokenadapt.runtime)")
+                        "no page zeroing per large tensor; see tokenadapt.runtime)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,6 +136,7 @@ def _train(args: argparse.Namespace) -> None:
             steps=args.steps, batch_size=args.batch_size, lr=args.lr, size=args.size, m=args.m, layers=args.layers,
             mode=args.mode, loss=args.loss, loss_frame=args.loss_frame, supervised=args.supervised, method=args.method,
             source_fov=args.source_fov, camera_kind=args.camera_kind, fov_range=tuple(args.fov_range), amp=args.amp,
+            teacher_cache_gb=args.teacher_cache_gb,
             num_workers=args.workers, checkpoint_every=args.checkpoint_every, seed=args.seed,
         )
         result = train_tokens(adapter, data, args.out, cfg, resume=args.resume)

@@ -45,3 +45,12 @@ def test_step_flops_finetune_backward_does_weight_gradients():
     ft = train_cost.step_flops(train_cost.make_run("finetune", size, 2, spec=TINY["da"]), x)
     assert tok[0] == ft[0] or abs(tok[0] - ft[0]) / ft[0] < 0.05  # same forwards (+ tokens)
     assert tok[1] < 0.75 * ft[1]  # no weight-gradient matmuls in the token backward
+
+
+def test_phases_split_the_step_and_a_warm_teacher_cache_skips_the_teacher(monkeypatch):
+    monkeypatch.setattr(train_cost, "SPEC", TINY["da"])
+    ph = train_cost.phases(["tokens", "tokens-cached"], (28, 28), 2, rounds=1)
+    assert ph["tokens"]["teacher forward"] > 0 and ph["tokens-cached"]["teacher forward"] == 0
+    for v in ph.values():
+        parts = sum(t for k, t in v.items() if k != "step")
+        assert abs(parts - v["step"]) < 1e-3 + 0.05 * v["step"]

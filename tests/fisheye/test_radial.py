@@ -83,7 +83,8 @@ def test_pixel_rays_table_matches_unproject_in_float64(name):
     ref, ref_valid = cam.unproject(grid.expand(cam.batch_shape + grid.shape))
     assert torch.equal(valid, ref_valid) and valid.any()
     assert (rays - ref)[valid].abs().max() * max(cam.fx.max(), cam.fy.max()) < 1e-7  # in pixels
-    assert torch.isfinite(rays).all() and torch.equal(rays[~valid], torch.tensor([0.0, 0.0, 1.0]).expand_as(rays[~valid]))
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    assert torch.isfinite(rays).all() and torch.equal(rays[~valid], axis.expand_as(rays[~valid]))
     assert torch.equal(pixel_rays(cam)[0], rays)  # pixel_rays takes the table
 
 

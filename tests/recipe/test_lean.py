@@ -72,7 +72,8 @@ def test_train_tokens_leaves_no_lean_forward_behind(tmp_path):
     adapter = tiny_depth_anything()
     data = [torch.rand(3, 28, 28, generator=torch.Generator().manual_seed(i)) for i in range(2)]
     train_tokens(adapter, data, tmp_path, TrainConfig(steps=1, batch_size=2, size=(28, 28), m=2), progress=False)
-    assert not any("forward" in vars(m) for m in adapter.model.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)))
+    convs = [m for m in adapter.model.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+    assert convs and not any("forward" in vars(m) for m in convs)
 
 
 def test_restore_leaves_foreign_forwards_alone():
@@ -81,3 +82,19 @@ def test_restore_leaves_foreign_forwards_alone():
     assert lean_frozen_convs(conv) == []
     restore_convs([conv])
     assert "forward" in vars(conv)
+
+
+def test_under_bf16_autocast_matches_autocast_convolution():
+    torch.manual_seed(0)
+    conv = nn.Conv2d(3, 4, 3, stride=2, padding=1).requires_grad_(False)
+    x = torch.randn(2, 3, 9, 10, requires_grad=True)
+    grads = []
+    for lean in (False, True):
+        if lean:
+            lean_frozen_convs(conv)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = conv(x)
+        (g,) = torch.autograd.grad(out.float().sum(), x)
+        assert g.dtype == torch.float32
+        grads.append(g)
+    torch.testing.assert_close(grads[1], grads[0], rtol=2e-2, atol=2e-2)

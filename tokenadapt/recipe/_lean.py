@@ -38,6 +38,9 @@ class _FrozenConv(torch.autograd.Function):
         # The adjoint of a convolution is the transposed convolution with the same weight (and back),
         # so grad_input is one plain forward kernel that never reads the input.
         (weight,) = ctx.saved_tensors
+        # Under autocast the forward ran in bf16 / fp16 and grad arrives so; autograd casts the result
+        # back to the input's dtype.
+        weight = weight.to(grad.dtype)
         shape, stride, padding, dilation, transposed, output_padding, groups = ctx.conf
         if transposed:
             return F.conv2d(grad, weight, None, stride, padding, dilation, groups), *([None] * 8)

@@ -37,6 +37,7 @@ from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_f
 from tokenadapt.models.base import DepthAdapter, as_adapter
 from tokenadapt.recipe._io import atomic_write, save_json
 from tokenadapt.recipe._lean import lean_frozen_convs, restore_convs
+from tokenadapt.recipe._teacher_cache import TeacherCache
 from tokenadapt.recipe.loss import LOSSES, masked_loss
 from tokenadapt.tokens import add_calibration_tokens, get_calibration_tokens
 
@@ -71,6 +72,7 @@ class TrainConfig:
     fit: Literal["fill", "fit"] = "fill"
     amp: Literal["none", "bf16", "fp16"] = "none"
     lean_convs: bool = True  # tokens: frozen convolutions save only their weight (same gradients, less memory)
+    teacher_cache_gb: float = 0.0  # > 0: keep teacher predictions between epochs, up to this many GiB
     num_workers: int = 0
     log_every: int = 10
     checkpoint_every: int = 200
@@ -88,6 +90,8 @@ class TrainConfig:
         for name, options in choices.items():
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}={getattr(self, name)!r}; use one of {list(options)}")
+        if not (isinstance(self.teacher_cache_gb, (int, float)) and self.teacher_cache_gb >= 0):
+            raise ValueError(f"teacher_cache_gb={self.teacher_cache_gb!r}; expected GiB >= 0 (0 turns the cache off)")
         if not (self.lr > 0 and 0 < self.source_fov < 180):
             raise ValueError(f"lr={self.lr} must be > 0 and source_fov={self.source_fov} in (0, 180) degrees")
 
@@ -148,6 +152,7 @@ class _Run:
             self.params = [p for p in self.model.parameters()]
             for p in self.params:
                 p.requires_grad_(True)
+        self.teacher_cache = TeacherCache(int(cfg.teacher_cache_gb * 2**30)) if cfg.teacher_cache_gb > 0 else None
         self._broadcast_params()
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, betas=cfg.betas)
         self.step = 0
@@ -207,9 +212,16 @@ class _Run:
         disparity = torch.where(valid, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
         return _fit_scale_shift(disparity, teacher_pred, valid)
 
+    def _teacher_predict(self, images: torch.Tensor) -> torch.Tensor:
+        """The frozen model on perspective images ``(B, 3, H, W)`` -> ``(B, H, W)`` float32, no grad."""
+        if self.tokens is not None:
+            with self.tokens.disabled():
+                return self.adapter(images).float()
+        return self.teacher(images).float()
+
     def loss(self, batch: Any) -> torch.Tensor:
-        images = batch["image"] if isinstance(batch, dict) else batch
-        images = images.to(self.adapter.device, self.adapter.dtype)  # (B, 3, H, W)
+        raw = batch["image"] if isinstance(batch, dict) else batch
+        images = raw.to(self.adapter.device, self.adapter.dtype)  # (B, 3, H, W)
         # The camera stream is a pure function of (seed, rank, step): resume is exact on every rank.
         gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.rank * 10_007 + self.step)
         cameras = sample_fisheye_cameras(
@@ -219,11 +231,10 @@ class _Run:
         source = self.source.to(images.device, torch.float32)
         fisheye, fish_valid = perspective_to_fisheye(images, source, cameras)  # (B, 3, H, W), (B, H, W)
         with torch.no_grad(), self._autocast():
-            if self.tokens is not None:
-                with self.tokens.disabled():
-                    teacher = self.adapter(images).float()  # (B, H, W)
-            else:
-                teacher = self.teacher(images).float()
+            if self.teacher_cache is None:
+                teacher = self._teacher_predict(images)  # (B, H, W)
+            else:  # keyed by the loader's tensor, so a CUDA run hashes no device copy
+                teacher = self.teacher_cache.predict(images, self._teacher_predict, key_images=raw)
         target = self._target(batch, images, teacher)
         with self._autocast():
             student = self.adapter(fisheye).float()  # (B, H, W), fisheye frame
