@@ -96,8 +96,9 @@ class WarpGrid:
 
     @property
     def pixels(self) -> torch.Tensor:
-        """Source pixel coordinates ``(B?, H, W, 2)`` per destination pixel (NaN where there is no ray), in
-        the layout of ``cv2.fisheye.initUndistortRectifyMap``'s maps; computed on first use."""
+        """Source pixel coordinates ``(B?, H, W, 2)`` per destination pixel, in the layout of
+        ``cv2.fisheye.initUndistortRectifyMap``'s maps; computed on first use. Where ``valid`` is False the
+        values mean nothing (NaN on the radial path)."""
         if self._pixels is None:
             fast = radial_grid(*self._cameras)
             self._pixels = (_per_pixel_map(*self._cameras) if fast is None else fast)[0]
