@@ -19,7 +19,6 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 SETTINGS = ("keep", "default")
@@ -36,6 +35,7 @@ def child(setting: str, steps: int) -> dict[str, float]:
         keep_freed_memory()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import train_cost
+    from geometry import timed  # warm-up, then the median of n runs
     from tokenadapt.fisheye import Pinhole, WarpGrid, sample_fisheye_cameras
 
     cv2.setNumThreads(torch.get_num_threads())
@@ -57,19 +57,10 @@ def child(setting: str, steps: int) -> dict[str, float]:
             cv2.remap(ims[i], *maps[i], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             cv2.remap(ds[i], *back[i], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
-    def median_of(fn, n):
-        fn()
-        ts = []
-        for _ in range(n):
-            t = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t)
-        return statistics.median(ts)
-
-    out = {"warp": median_of(warp, 15), "remap": median_of(remap, 15)}
+    out = {"warp": timed(warp, 15), "remap": timed(remap, 15)}
     run = train_cost.make_run("tokens", (518, 518), 2)
     x = train_cost.images(2, (518, 518))
-    out["step"] = median_of(lambda: train_cost.step(run, x), steps)
+    out["step"] = timed(lambda: train_cost.step(run, x), steps)
     return out
 
 
