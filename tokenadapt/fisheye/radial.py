@@ -181,7 +181,8 @@ def radial_rays(camera: Camera) -> tuple[torch.Tensor, torch.Tensor] | None:
 
     if not getattr(camera, "radial", False):
         return None
-    # (Cameras whose parameters need gradients: _quarter_ratio declines them, as radial_grid does.)
+    if any(p.requires_grad for p in camera.params().values()):
+        return None  # before reading f off them (a float() of a grad tensor warns); _quarter_ratio would decline too
     # The virtual camera's focal length is the real one's, so the table's tolerance (in its pixels) is the
     # same fraction of a real pixel; float64 through the sines (float32 angles cost ~1e-4 px at 518 px).
     f = max(float(camera.params()[n].max()) for n in ("fx", "fy"))
