@@ -5,13 +5,19 @@
 '0.1.0'
 """
 
-__version__ = "0.1.0"
+from typing import TYPE_CHECKING, Any
 
-from .backends import Backend, BlockSpec, register_backend, registered_backends  # noqa: E402
-from .config import TokenSetConfig  # noqa: E402
-from .io import TokenFileError, load_calibration_tokens, read_metadata, read_token_file  # noqa: E402
-from .runtime import keep_freed_memory  # noqa: E402
-from .tokens import CalibrationTokens, add_calibration_tokens, get_calibration_tokens  # noqa: E402
+from ._version import __version__
+from .attach import add_calibration_tokens, load_calibration_tokens
+from .backends import Backend, BlockSpec, register_backend, registered_backends
+from .config import TokenSetConfig
+from .io import TokenFileError, read_metadata, read_token_file
+from .runtime import keep_freed_memory
+from .tokens import CalibrationTokens, get_calibration_tokens
+
+if TYPE_CHECKING:  # what the lazy names below resolve to, for IDEs and type checkers
+    from .models import DepthAdapter, GenericAdapter, adapter_for, load_depth_model, register_adapter
+    from .recipe import TrainConfig, evaluate, predict, train_tokens
 
 # The recipe and the depth adapters import timm / transformers only when used.
 _LAZY = {
@@ -27,12 +33,17 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):  # PEP 562: lazy attributes
+def __getattr__(name: str) -> Any:  # PEP 562: lazy attributes
     if name in _LAZY:
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'tokenadapt' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "Backend",

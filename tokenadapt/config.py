@@ -6,15 +6,19 @@ metadata, so a file describes itself without any side-car JSON.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import asdict, dataclass
 from typing import Any, Literal, get_args
+
+from ._dataclass import strict_from_dict
 
 Mode = Literal["layerwise", "single", "shared"]
 Init = Literal["normal", "zeros"]
 
 MODES: tuple[str, ...] = get_args(Mode)
 INITS: tuple[str, ...] = get_args(Init)
+DEFAULT_M = 8  # tokens per block (paper: 8); every default of ``m`` in the library reads this
 
 # Set names become parameter names and safetensors keys: keep them plain.
 _NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
@@ -35,13 +39,15 @@ def check_name(name: object) -> str:
     return name
 
 
-def normalize_layers(layers: object, num_blocks: int) -> tuple[int, ...]:
+def normalize_layers(layers: object, num_blocks: int | None) -> tuple[int, ...]:
     """Turn the user's `layers` into sorted, unique, non-negative block indices.
 
     Args:
         layers: None (every block), an int, or a sequence of ints; negative
-            indices count from the end, as in Python.
-        num_blocks: how many transformer blocks the model has.
+            indices count from the end, as in Python. An empty sequence (``[]`` or
+            ``()``) is an error, never "every block".
+        num_blocks: how many transformer blocks the model has; None checks only the
+            types and duplicates (before the model is known) and returns the indices as given.
 
     >>> normalize_layers(None, 4)
     (0, 1, 2, 3)
@@ -49,7 +55,7 @@ def normalize_layers(layers: object, num_blocks: int) -> tuple[int, ...]:
     (0, 3)
     """
     if layers is None:
-        return tuple(range(num_blocks))
+        return tuple(range(num_blocks)) if num_blocks is not None else ()
     if isinstance(layers, bool) or not isinstance(layers, (int, list, tuple, range)):
         raise TypeError(
             f"layers={layers!r} has type {type(layers).__name__}; expected None, an int "
@@ -57,11 +63,14 @@ def normalize_layers(layers: object, num_blocks: int) -> tuple[int, ...]:
         )
     items = [layers] if isinstance(layers, int) else list(layers)
     if not items:
-        raise ValueError("layers=[] selects no block; pass None for every block or a non-empty list")
+        raise ValueError(f"layers={layers!r} selects no block; pass None for every block or a non-empty list")
     out = []
     for item in items:
         if isinstance(item, bool) or not isinstance(item, int):
             raise TypeError(f"layers={layers!r} contains {item!r}; every entry must be an int")
+        if num_blocks is None:
+            out.append(item)
+            continue
         if not -num_blocks <= item < num_blocks:
             raise ValueError(
                 f"layers={list(items)} has {item}, out of range for a {num_blocks}-block model; "
@@ -70,7 +79,33 @@ def normalize_layers(layers: object, num_blocks: int) -> tuple[int, ...]:
         out.append(item % num_blocks)
     if len(set(out)) != len(out):
         raise ValueError(f"layers={list(items)} names a block twice; list each block once")
-    return tuple(sorted(out))
+    return tuple(sorted(out)) if num_blocks is not None else tuple(out)
+
+
+def check_token_options(name: object, mode: object, m: object, init: object, init_std: object) -> None:
+    """Validate the options of a token set that do not depend on the model.
+
+    `TokenSetConfig` calls this, and so does every front end that takes these options
+    (``TrainConfig``, the CLI), so a bad value fails before any model is touched, with one message.
+
+    >>> check_token_options("a", "layerwise", 0, "normal", 0.02)
+    Traceback (most recent call last):
+    ValueError: m=0; expected an int >= 1 (tokens per block)
+    """
+    check_name(name)
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is not a mode; use one of {list(MODES)}")
+    if init not in INITS:
+        raise ValueError(f"init={init!r} is not an init; use one of {list(INITS)}")
+    if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+        raise ValueError(f"m={m!r}; expected an int >= 1 (tokens per block)")
+    if (
+        isinstance(init_std, bool)
+        or not isinstance(init_std, (int, float))
+        or not math.isfinite(init_std)
+        or not 0 <= init_std <= 10
+    ):
+        raise ValueError(f"init_std={init_std!r}; expected a finite float in [0, 10] (the paper's scale is 0.02)")
 
 
 @dataclass(frozen=True)
@@ -102,16 +137,14 @@ class TokenSetConfig:
     init_std: float = 0.02
 
     def __post_init__(self) -> None:
-        check_name(self.name)
-        if self.mode not in MODES:
-            raise ValueError(f"mode={self.mode!r} is not a mode; use one of {list(MODES)}")
-        if self.init not in INITS:
-            raise ValueError(f"init={self.init!r} is not an init; use one of {list(INITS)}")
-        for field_name in ("m", "dim", "num_blocks"):
+        check_token_options(self.name, self.mode, self.m, self.init, self.init_std)
+        for field_name in ("dim", "num_blocks"):
             value = getattr(self, field_name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{field_name}={value!r}; expected an int >= 1")
-        object.__setattr__(self, "layers", normalize_layers(list(self.layers), self.num_blocks))
+        # layers may arrive as the user gave them (None, an int, a list): normalized here, once.
+        object.__setattr__(self, "layers", normalize_layers(self.layers, self.num_blocks))
+        object.__setattr__(self, "init_std", float(self.init_std))
 
     @property
     def num_slots(self) -> int:
@@ -137,16 +170,6 @@ class TokenSetConfig:
         >>> TokenSetConfig.from_dict(c.to_dict()) == c
         True
         """
-        if not isinstance(data, dict):
-            raise ValueError(f"token-set config must be a JSON object, got {type(data).__name__}")
-        known = set(cls.__dataclass_fields__)
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"token-set config has unknown keys {sorted(unknown)}; expected {sorted(known)}")
-        required = {"name", "mode", "layers", "m", "dim", "num_blocks"}
-        missing = required - set(data)
-        if missing:
-            raise ValueError(f"token-set config lacks keys {sorted(missing)}")
-        if not isinstance(data["layers"], list):
-            raise ValueError(f"token-set config layers={data['layers']!r}; expected a list of ints")
-        return cls(**{**data, "layers": tuple(data["layers"])})
+        if isinstance(data, dict) and not isinstance(data.get("layers"), list):
+            raise ValueError(f"token-set config layers={data.get('layers')!r}; expected a list of ints")
+        return strict_from_dict(cls, data, what="token-set configs", tuples=("layers",))

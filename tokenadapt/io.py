@@ -20,8 +20,8 @@ fails with `TokenFileError` and never executes code (there is no pickle here).
 from __future__ import annotations
 
 import json
+import os
 import struct
-from collections.abc import Sequence
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -29,12 +29,12 @@ from typing import Any
 import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
-from torch import nn
 
-from . import __version__
 from ._atomic import atomic_write
+from ._version import __version__
 from .config import TokenSetConfig
-from .tokens import CalibrationTokens, attach, prepare
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "TokenFileError", "read_metadata", "read_token_file", "write_token_file"]
 
 FORMAT = "tokenadapt.calibration_tokens"
 FORMAT_VERSION = 1
@@ -48,13 +48,24 @@ class TokenFileError(ValueError):
     """A file that is not a valid tokenadapt token file (corrupt, truncated, foreign)."""
 
 
-def save_tokens(
-    tokens: CalibrationTokens,
+def write_token_file(
     path: str | PathLike[str],
+    tensors: dict[str, torch.Tensor],
+    configs: dict[str, TokenSetConfig],
+    *,
+    model_class: str,
+    family: str,
     metadata: dict[str, Any] | None = None,
-    names: Sequence[str] | None = None,
 ) -> int:
-    """Write `tokens` to `path` atomically (temp file in the same folder, then rename).
+    """Write token sets to `path` atomically (temp file in the same folder, then rename).
+
+    Args:
+        path: the target file, e.g. ``fisheye.safetensors``; its folder must exist.
+        tensors: ``{set name: (L, M, F) tensor}``.
+        configs: ``{set name: TokenSetConfig}``, one per tensor.
+        model_class: ``module.QualName`` of the model the tokens belong to.
+        family: the backend that found its blocks.
+        metadata: the caller's JSON-serialisable metadata (at most 2 KiB).
 
     Returns:
         The file size in bytes.
@@ -64,27 +75,30 @@ def save_tokens(
         raise FileNotFoundError(f"cannot save to {str(path)!r}: folder {str(path.parent)!r} does not exist; create it first")
     if path.is_dir():
         raise IsADirectoryError(f"cannot save to {str(path)!r}: it is a folder; give a file name like fisheye.safetensors")
-    selected = list(tokens.names if names is None else names)
-    if not selected:
+    if not tensors:
         raise ValueError("there are no token sets to save; add one with add_calibration_tokens first")
-    for name in selected:
-        tokens.config(name)  # raises KeyError naming the known sets
     user = _check_user_metadata(metadata)
-    tensors = {name: tokens[name].detach().to("cpu").contiguous() for name in selected}
+    cpu = {name: t.detach().to("cpu").contiguous() for name, t in tensors.items()}
+    for name, tensor in cpu.items():
+        if not torch.isfinite(tensor).all():
+            raise ValueError(
+                f"token set {name!r} holds NaN or infinite values; nothing was written. Its training "
+                "diverged: lower the learning rate or reload the last good file"
+            )
+    any_config = next(iter(configs.values()))
     header = {
         "format_version": FORMAT_VERSION,
         "tokenadapt_version": __version__,
-        "model_class": tokens.model_class,
-        "family": tokens.family,
-        "num_blocks": tokens.num_blocks,
-        "dim": tokens.dim,
+        "model_class": model_class,
+        "family": family,
+        "num_blocks": any_config.num_blocks,
+        "dim": any_config.dim,
         "sets": {
-            name: {**tokens.config(name).to_dict(), "dtype": str(tensors[name].dtype).removeprefix("torch.")}
-            for name in selected
+            name: {**configs[name].to_dict(), "dtype": str(cpu[name].dtype).removeprefix("torch.")} for name in cpu
         },
         "user": user,
     }
-    data = st_save(tensors, metadata={"format": FORMAT, "tokenadapt": json.dumps(header, sort_keys=True)})
+    data = st_save(cpu, metadata={"format": FORMAT, "tokenadapt": json.dumps(header, sort_keys=True)})
     atomic_write(path, lambda handle: handle.write(data))
     return len(data)
 
@@ -120,8 +134,24 @@ def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"token file {str(path)!r} does not exist (or is not a file)")
-    data = path.read_bytes()
-    meta = _parse_safetensors_header(data, path)
+    # The header is parsed and bounded before the body is read: a huge junk file is refused
+    # after reading at most 1 MiB of it.
+    with path.open("rb") as handle:
+        file_size = os.fstat(handle.fileno()).st_size
+        prefix = handle.read(8)
+        if len(prefix) < 8:
+            raise TokenFileError(f"{path}: {file_size} bytes is too short for a safetensors file (truncated?)")
+        (size,) = struct.unpack("<Q", prefix)
+        if size > _MAX_HEADER:
+            raise TokenFileError(
+                f"{path}: the safetensors header claims {size} bytes; token file headers are under "
+                f"{_MAX_HEADER} bytes (not a token file, or corrupt)"
+            )
+        if size > file_size - 8:
+            raise TokenFileError(f"{path}: header length {size} does not fit in a {file_size}-byte file (truncated?)")
+        meta = _parse_safetensors_header(handle.read(size), file_size - 8 - size, path)
+        handle.seek(0)
+        data = handle.read()
     try:
         tensors = st_load(data)
     except Exception as err:  # safetensors raises its own error types
@@ -141,20 +171,18 @@ def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str
     return header, tensors
 
 
-def _parse_safetensors_header(data: bytes, path: Path) -> dict[str, str]:
-    """Check the safetensors framing by hand; return its ``__metadata__``."""
-    if len(data) < 8:
-        raise TokenFileError(f"{path}: {len(data)} bytes is too short for a safetensors file (truncated?)")
-    (size,) = struct.unpack("<Q", data[:8])
-    if size > min(_MAX_HEADER, len(data) - 8):
-        raise TokenFileError(f"{path}: header length {size} does not fit in a {len(data)}-byte file (not safetensors, or truncated)")
+def _parse_safetensors_header(raw: bytes, body: int, path: Path) -> dict[str, str]:
+    """Check the safetensors framing by hand (`raw`: the header bytes, `body`: the bytes after it).
+
+    Returns:
+        The header's ``__metadata__``.
+    """
     try:
-        header = json.loads(data[8 : 8 + size].decode("utf-8"))
+        header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise TokenFileError(f"{path}: the safetensors header is not valid JSON (corrupt or not safetensors)") from None
     if not isinstance(header, dict):
         raise TokenFileError(f"{path}: the safetensors header is not a JSON object")
-    body = len(data) - 8 - size
     meta = header.pop("__metadata__", None)
     end_max = 0
     for name, entry in header.items():
@@ -212,89 +240,6 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
             raise TokenFileError(f"{path}: set {name!r} config disagrees with the file header")
         configs[name] = cfg
     return {**header, "sets": configs}
-
-
-def load_calibration_tokens(
-    model: nn.Module,
-    path: str | PathLike[str],
-    *,
-    names: Sequence[str] | None = None,
-    rename: dict[str, str] | None = None,
-    blocks: Sequence[nn.Module] | None = None,
-    freeze_base: bool = True,
-    expect: dict[str, Any] | None = None,
-) -> CalibrationTokens:
-    """Attach the token sets of a file to `model` (patching it if needed).
-
-    The file is validated against the model before anything changes: on any
-    error the model is exactly as it was.
-
-    Args:
-        model: the model the tokens were trained for (same block count and width).
-        path: a file written by `CalibrationTokens.save`.
-        names: which sets to load (default: all in the file).
-        rename: ``{name_in_file: new_name}``, e.g. to load two files that both
-            call their set ``default``.
-        blocks: the blocks, for models no backend knows (as in `add_calibration_tokens`).
-        freeze_base: freeze the model's own parameters, if this call patches it.
-        expect: optional ``{"mode": ..., "m": ..., "layers": [...]}`` that every
-            loaded set must match, e.g. to refuse a ``single`` file where a
-            ``layerwise`` one is wanted.
-
-    Returns:
-        The model's `CalibrationTokens`; the last loaded set is active.
-
-    Raises:
-        FileNotFoundError, TokenFileError: the file is missing or invalid.
-        ValueError: the file does not fit the model (block count, width, names).
-    """
-    header, tensors = read_token_file(path)
-    selected = list(header["sets"]) if names is None else list(names)
-    for name in selected:
-        if name not in header["sets"]:
-            raise ValueError(f"names={selected}: {name!r} is not in {str(path)!r}, which has {list(header['sets'])}")
-    rename = dict(rename or {})
-    existing, spec = prepare(model, blocks, None)
-    if existing is not None:
-        num_blocks, dim, taken = existing.num_blocks, existing.dim, set(existing.names)
-    else:
-        num_blocks, dim, taken = len(spec.blocks), spec.dim, set()
-    if header["num_blocks"] != num_blocks:
-        raise ValueError(
-            f"{str(path)!r} was made for a {header['num_blocks']}-block model ({header['model_class']}); "
-            f"this model has {num_blocks} blocks. Load it into the model it was trained for"
-        )
-    if header["dim"] != dim:
-        raise ValueError(
-            f"{str(path)!r} holds tokens of width {header['dim']} ({header['model_class']}); this model's "
-            f"blocks are {dim} wide. Load it into the model it was trained for"
-        )
-    configs = []
-    for name in selected:
-        new_name = rename.get(name, name)
-        cfg = TokenSetConfig.from_dict({**header["sets"][name].to_dict(), "name": new_name})
-        _check_expected(cfg, expect or {}, path)
-        if new_name in taken:
-            raise ValueError(
-                f"this model already has a token set named {new_name!r}; load with rename={{{name!r}: 'other_name'}}"
-            )
-        taken.add(new_name)
-        configs.append((cfg, tensors[name]))
-    manager = existing if existing is not None else attach(model, spec, freeze_base)
-    for cfg, tensor in configs:
-        manager._insert(cfg, tensor)
-    return manager
-
-
-def _check_expected(cfg: TokenSetConfig, expect: dict[str, Any], path: str | PathLike[str]) -> None:
-    unknown = set(expect) - {"mode", "m", "layers"}
-    if unknown:
-        raise ValueError(f"expect= has unknown keys {sorted(unknown)}; use mode, m or layers")
-    actual = {"mode": cfg.mode, "m": cfg.m, "layers": list(cfg.layers)}
-    for key, wanted in expect.items():
-        wanted = list(wanted) if key == "layers" else wanted
-        if actual[key] != wanted:
-            raise ValueError(f"{str(path)!r} set {cfg.name!r} has {key}={actual[key]!r}; expected {key}={wanted!r}")
 
 
 def read_metadata(path: str | PathLike[str]) -> dict[str, Any]:

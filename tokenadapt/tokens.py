@@ -21,9 +21,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from .backends import BlockSpec, explicit_spec, resolve_blocks
-from .config import Init, Mode, TokenSetConfig, check_name, normalize_layers
-from .patch import TokenForward, patch_block, patched_forward, unpatch_block
+from .backends.registry import BlockSpec
+from .config import Init, Mode, TokenSetConfig
+from .io import write_token_file
+from .patch import TokenForward, unpatch_block
+
+__all__ = ["ATTR", "CalibrationTokens", "get_calibration_tokens", "initial_values"]
 
 ATTR = "_tokenadapt"  # where the manager hangs on the model
 _PARAM_PREFIX = "tokens_"
@@ -50,7 +53,7 @@ class CalibrationTokens(nn.Module):
     True
     """
 
-    def __init__(self, spec: BlockSpec, model: nn.Module) -> None:
+    def __init__(self, spec: BlockSpec, model: nn.Module, *, freeze_base: bool = True) -> None:
         super().__init__()
         # Plain attributes (object.__setattr__): the blocks and the model must not be
         # registered as submodules here, or they would appear twice in module trees.
@@ -62,7 +65,10 @@ class CalibrationTokens(nn.Module):
         self._enabled = True
         self._removed = False
         self._carry: dict[tuple[str, int], torch.Tensor] = {}
-        self._frozen: list[tuple[nn.Parameter, bool]] = []
+        # (parameter, its requires_grad before patching): frozen by attach, restored by remove().
+        self._frozen: list[tuple[nn.Parameter, bool]] = (
+            [(p, p.requires_grad) for p in model.parameters()] if freeze_base else []
+        )
 
     # ------------------------------------------------------------------ sets
     @property
@@ -120,27 +126,36 @@ class CalibrationTokens(nn.Module):
         generator: torch.Generator | None = None,
     ) -> TokenSetConfig:
         """Add a token set; see `add_calibration_tokens` for the arguments."""
-        self._check_alive()
-        cfg = TokenSetConfig(
-            name=check_name(name),
-            mode=mode,
-            layers=normalize_layers(layers, self.num_blocks),
-            m=m,
-            dim=self.dim,
-            num_blocks=self.num_blocks,
-            init=init,
-            init_std=float(init_std),
-        )
-        if name in self._configs:
-            raise ValueError(f"name={name!r} already names a token set on this model ({self.names}); pick another name")
-        data = torch.zeros(cfg.shape, dtype=torch.float32)
-        if init == "normal":
-            data.normal_(0.0, cfg.init_std, generator=generator)
-        self._insert(cfg, data)
+        cfg = self.new_config(name, layers, m, mode, init, init_std)
+        self.insert_set(cfg, initial_values(cfg, generator))
         return cfg
 
-    def _insert(self, cfg: TokenSetConfig, data: torch.Tensor) -> None:
-        """Register a validated set with its initial values (any float dtype)."""
+    def new_config(
+        self, name: str, layers: int | Sequence[int] | None, m: int, mode: Mode, init: Init, init_std: float
+    ) -> TokenSetConfig:
+        """The validated `TokenSetConfig` of a new set on this model; changes nothing."""
+        self._check_alive()
+        cfg = TokenSetConfig(name, mode, layers, m, self.dim, self.num_blocks, init, init_std)  # type: ignore[arg-type]
+        self._check_free(cfg.name)
+        return cfg
+
+    def insert_set(self, cfg: TokenSetConfig, data: torch.Tensor) -> None:
+        """Register a set with its values ``(L, M, F)`` (any float dtype; moved to the blocks' device).
+
+        The public way in for loaders (`load_calibration_tokens`) and for `add_set`.
+
+        Raises:
+            ValueError: `cfg` does not fit this model, its name is taken, or `data` has another shape.
+        """
+        self._check_alive()
+        if (cfg.num_blocks, cfg.dim) != (self.num_blocks, self.dim):
+            raise ValueError(
+                f"set {cfg.name!r} is for {cfg.num_blocks} blocks of width {cfg.dim}; this model has "
+                f"{self.num_blocks} of width {self.dim}"
+            )
+        self._check_free(cfg.name)
+        if tuple(data.shape) != cfg.shape:
+            raise ValueError(f"set {cfg.name!r}: values of shape {tuple(data.shape)}; its config says {cfg.shape}")
         ref = next(self._spec.blocks[0].parameters(), None)
         device = ref.device if ref is not None else torch.device("cpu")
         dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
@@ -237,9 +252,20 @@ class CalibrationTokens(nn.Module):
         Returns:
             The file's size in bytes.
         """
-        from .io import save_tokens
+        if isinstance(names, str):
+            raise TypeError(f"names={names!r} is one string; pass a list of set names, e.g. names=[{names!r}]")
+        selected = list(self.names if names is None else names)
+        for name in selected:
+            self._check_known(name)
+        return write_token_file(
+            path, {n: self[n] for n in selected}, {n: self._configs[n] for n in selected},
+            model_class=self.model_class, family=self.family, metadata=metadata,
+        )
 
-        return save_tokens(self, path, metadata=metadata, names=names)
+    def freeze_base(self) -> None:
+        """Set ``requires_grad=False`` on the base parameters recorded at creation."""
+        for param, _ in self._frozen:
+            param.requires_grad_(False)
 
     def extra_repr(self) -> str:
         sets = ", ".join(f"{c.name}: {c.mode} m={c.m} layers={list(c.layers)}" for c in self._configs.values())
@@ -348,6 +374,10 @@ class CalibrationTokens(nn.Module):
         if name not in self._configs:
             raise KeyError(f"no token set named {name!r}; this model has {self.names}")
 
+    def _check_free(self, name: str) -> None:
+        if name in self._configs:
+            raise ValueError(f"name={name!r} already names a token set on this model ({self.names}); pick another name")
+
     def _check_alive(self) -> None:
         if self._removed:
             raise RuntimeError("these calibration tokens were removed from their model; add new ones")
@@ -359,86 +389,9 @@ def get_calibration_tokens(model: nn.Module) -> CalibrationTokens | None:
     return found if isinstance(found, CalibrationTokens) else None
 
 
-def prepare(
-    model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None
-) -> tuple[CalibrationTokens | None, BlockSpec | None]:
-    """Check `model` can take tokens, changing nothing.
-
-    Returns:
-        ``(manager, None)`` when the model already has tokens (checked against
-        ``blocks=``), else ``(None, spec)`` with the blocks a new manager would patch.
-    """
-    if not isinstance(model, nn.Module):
-        raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
-    existing = get_calibration_tokens(model)
-    if existing is not None:
-        if blocks is not None and tuple(blocks) != existing.blocks:
-            raise ValueError("blocks= differs from the blocks this model's tokens already use; use the same blocks")
-        return existing, None
-    spec = explicit_spec(blocks, dim) if blocks is not None else resolve_blocks(model)
-    for index, block in enumerate(spec.blocks):
-        if patched_forward(block) is not None:
-            raise ValueError(f"block {index} already carries calibration tokens of another model; remove() them first")
-    return None, spec
-
-
-def attach(model: nn.Module, spec: BlockSpec, freeze_base: bool) -> CalibrationTokens:
-    """Create the model's manager over `spec`'s blocks (from `prepare`) and patch them."""
-    manager = CalibrationTokens(spec, model)
-    if freeze_base:
-        manager._frozen = [(p, p.requires_grad) for p in model.parameters()]
-    for index, block in enumerate(spec.blocks):
-        patch_block(block, index, manager)
-    for param, _ in manager._frozen:
-        param.requires_grad_(False)
-    model.add_module(ATTR, manager)
-    return manager
-
-
-def add_calibration_tokens(
-    model: nn.Module,
-    layers: int | Sequence[int] | None = None,
-    m: int = 8,
-    mode: Mode = "layerwise",
-    name: str = "default",
-    *,
-    blocks: Sequence[nn.Module] | None = None,
-    dim: int | None = None,
-    init: Init = "normal",
-    init_std: float = 0.02,
-    freeze_base: bool = True,
-    generator: torch.Generator | None = None,
-) -> CalibrationTokens:
-    """Add a set of M learnable tokens to the selected transformer blocks of `model`.
-
-    Each selected block sees its tokens appended to its input sequence
-    ``(B, N, F) -> (B, N+M, F)`` and returns only the first N outputs, so
-    everything outside the blocks keeps its shapes.
-
-    Args:
-        model: a timm or Hugging Face ViT (see the backends), or any model with
-            ``blocks=`` given.
-        layers: block indices (negative count from the end); None = every block.
-        m: tokens per block (M >= 1).
-        mode: ``layerwise`` (paper), ``single`` or ``shared``; see `TokenSetConfig`.
-        name: the set's name; a second call with another name adds another set.
-        blocks: the transformer blocks in order, for models no backend knows.
-        dim: token width for ``blocks=`` when it cannot be inferred.
-        init: ``normal`` (std `init_std`) or ``zeros``.
-        init_std: standard deviation of the normal init.
-        freeze_base: set ``requires_grad=False`` on the model's own parameters
-            (restored by `CalibrationTokens.remove`).
-        generator: random generator for a reproducible init.
-
-    Returns:
-        The model's `CalibrationTokens` (one per model), with the new set active.
-    """
-    existing, spec = prepare(model, blocks, dim)
-    num_blocks = existing.num_blocks if existing is not None else len(spec.blocks)
-    # Validate everything before touching the model, so bad input changes nothing.
-    TokenSetConfig(check_name(name), mode, normalize_layers(layers, num_blocks), m, 1, num_blocks, init, init_std)
-    if existing is not None and name in existing.names:
-        raise ValueError(f"name={name!r} already names a token set on this model ({existing.names}); pick another name")
-    manager = existing if existing is not None else attach(model, spec, freeze_base)
-    manager.add_set(name, layers, m, mode, init=init, init_std=init_std, generator=generator)
-    return manager
+def initial_values(cfg: TokenSetConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+    """A new set's starting values ``(L, M, F)`` float32: normal(0, ``init_std``) or zeros."""
+    data = torch.zeros(cfg.shape, dtype=torch.float32)
+    if cfg.init == "normal":
+        data.normal_(0.0, cfg.init_std, generator=generator)
+    return data

@@ -145,11 +145,20 @@ def test_foreign_and_missing_files(tmp_path):
 
 def test_nan_tokens_are_refused(tmp_path):
     tokens = ta.add_calibration_tokens(_vit())
+    path = tmp_path / "t.safetensors"
+    tokens.save(path)
+    before = path.read_bytes()
     with torch.no_grad():
         tokens["default"][0, 0, 0] = float("nan")
-    tokens.save(tmp_path / "t.safetensors")
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        tokens.save(path)
+    assert path.read_bytes() == before  # nothing written
+    # A file whose values were damaged after saving is refused on load.
+    (size,) = struct.unpack("<Q", before[:8])
+    body = 8 + size
+    path.write_bytes(before[:body] + struct.pack("<f", float("nan")) + before[body + 4 :])
     with pytest.raises(TokenFileError, match="NaN"):
-        ta.load_calibration_tokens(_vit(), tmp_path / "t.safetensors")
+        ta.load_calibration_tokens(_vit(), path)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -8,14 +8,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from tokenadapt.attach import load_calibration_tokens
 from tokenadapt.models.base import DepthAdapter
+from tokenadapt.tokens import CalibrationTokens, get_calibration_tokens
 
 __all__ = ["base_model", "check_token_files", "with_token_file"]
 
 
-def _attached(adapter: DepthAdapter) -> Any:
-    from tokenadapt.tokens import get_calibration_tokens
-
+def _attached(adapter: DepthAdapter) -> CalibrationTokens | None:
     return get_calibration_tokens(adapter.model)
 
 
@@ -35,9 +35,7 @@ def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iter
             f"cannot load {str(path)!r}: the model already carries calibration tokens; call "
             "tokens.remove() first, or evaluate the attached tokens without passing token files"
         )
-    import tokenadapt
-
-    tokens = tokenadapt.load_calibration_tokens(adapter.model, path, blocks=adapter.blocks)
+    tokens = load_calibration_tokens(adapter.model, path, blocks=adapter.blocks)
     try:
         yield tokens
     finally:

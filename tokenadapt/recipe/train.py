@@ -39,7 +39,8 @@ from tokenadapt.recipe._io import atomic_write, save_json
 from tokenadapt.recipe._lean import lean_frozen_convs, restore_convs
 from tokenadapt.recipe._teacher_cache import TeacherCache
 from tokenadapt.recipe.loss import LOSSES, masked_loss
-from tokenadapt.tokens import add_calibration_tokens, get_calibration_tokens
+from tokenadapt.attach import add_calibration_tokens
+from tokenadapt.tokens import get_calibration_tokens
 
 __all__ = ["TrainConfig", "TrainResult", "TrainingError", "train_tokens"]
 

@@ -1,0 +1,189 @@
+"""How tokens get onto a model: add a new set, load sets from a file, find what a model carries.
+
+``prepare`` checks a model can take tokens and changes nothing; ``attach`` patches its blocks
+and hangs one `CalibrationTokens` on it. `add_calibration_tokens` and
+`load_calibration_tokens` validate everything (and build the values) before ``attach``, so a
+failed call leaves the model exactly as it was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from os import PathLike
+from typing import Any
+
+import torch
+from torch import nn
+
+from .backends.registry import BlockSpec, explicit_spec, resolve_blocks
+from .config import DEFAULT_M, Init, Mode, TokenSetConfig
+from .io import read_token_file
+from .patch import patch_block, patched_forward
+from .tokens import ATTR, CalibrationTokens, get_calibration_tokens, initial_values
+
+__all__ = ["add_calibration_tokens", "attach", "load_calibration_tokens", "prepare"]
+
+
+def prepare(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None) -> CalibrationTokens | BlockSpec:
+    """Check `model` can take tokens, changing nothing.
+
+    Returns:
+        The model's `CalibrationTokens` when it already has some (checked against
+        ``blocks=``), else the `BlockSpec` of the blocks a new manager would patch.
+    """
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
+    existing = get_calibration_tokens(model)
+    if existing is not None:
+        if blocks is not None and tuple(blocks) != existing.blocks:
+            raise ValueError("blocks= differs from the blocks this model's tokens already use; use the same blocks")
+        return existing
+    spec = explicit_spec(blocks, dim) if blocks is not None else resolve_blocks(model)
+    for index, block in enumerate(spec.blocks):
+        if patched_forward(block) is not None:
+            raise ValueError(f"block {index} already carries calibration tokens of another model; remove() them first")
+    return spec
+
+
+def attach(model: nn.Module, spec: BlockSpec, freeze_base: bool) -> CalibrationTokens:
+    """Create the model's manager over `spec`'s blocks (from `prepare`) and patch them."""
+    manager = CalibrationTokens(spec, model, freeze_base=freeze_base)
+    for index, block in enumerate(spec.blocks):
+        patch_block(block, index, manager)
+    manager.freeze_base()
+    model.add_module(ATTR, manager)
+    return manager
+
+
+def add_calibration_tokens(
+    model: nn.Module,
+    layers: int | Sequence[int] | None = None,
+    m: int = DEFAULT_M,
+    mode: Mode = "layerwise",
+    name: str = "default",
+    *,
+    blocks: Sequence[nn.Module] | None = None,
+    dim: int | None = None,
+    init: Init = "normal",
+    init_std: float = 0.02,
+    freeze_base: bool = True,
+    generator: torch.Generator | None = None,
+) -> CalibrationTokens:
+    """Add a set of M learnable tokens to the selected transformer blocks of `model`.
+
+    Each selected block sees its tokens appended to its input sequence
+    ``(B, N, F) -> (B, N+M, F)`` and returns only the first N outputs, so
+    everything outside the blocks keeps its shapes.
+
+    Args:
+        model: a timm or Hugging Face ViT (see the backends), or any model with
+            ``blocks=`` given.
+        layers: block indices (negative count from the end); None = every block.
+        m: tokens per block (M >= 1).
+        mode: ``layerwise`` (paper), ``single`` or ``shared``; see `TokenSetConfig`.
+        name: the set's name; a second call with another name adds another set.
+        blocks: the transformer blocks in order, for models no backend knows.
+        dim: token width for ``blocks=`` when it cannot be inferred.
+        init: ``normal`` (std `init_std`) or ``zeros``.
+        init_std: standard deviation of the normal init.
+        freeze_base: set ``requires_grad=False`` on the model's own parameters
+            (restored by `CalibrationTokens.remove`).
+        generator: random generator for a reproducible init.
+
+    Returns:
+        The model's `CalibrationTokens` (one per model), with the new set active.
+    """
+    found = prepare(model, blocks, dim)
+    # Validate everything, and allocate the values, before touching the model: bad input
+    # (or running out of memory) changes nothing.
+    if isinstance(found, CalibrationTokens):
+        cfg = found.new_config(name, layers, m, mode, init, init_std)
+    else:
+        cfg = TokenSetConfig(name, mode, layers, m, found.dim, len(found.blocks), init, init_std)  # type: ignore[arg-type]
+    values = initial_values(cfg, generator)
+    manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
+    manager.insert_set(cfg, values)
+    return manager
+
+
+def load_calibration_tokens(
+    model: nn.Module,
+    path: str | PathLike[str],
+    *,
+    names: Sequence[str] | None = None,
+    rename: dict[str, str] | None = None,
+    blocks: Sequence[nn.Module] | None = None,
+    freeze_base: bool = True,
+    expect: dict[str, Any] | None = None,
+) -> CalibrationTokens:
+    """Attach the token sets of a file to `model` (patching it if needed).
+
+    The file is validated against the model before anything changes: on any
+    error the model is exactly as it was.
+
+    Args:
+        model: the model the tokens were trained for (same block count and width).
+        path: a file written by `CalibrationTokens.save`.
+        names: which sets to load (default: all in the file).
+        rename: ``{name_in_file: new_name}``, e.g. to load two files that both
+            call their set ``default``.
+        blocks: the blocks, for models no backend knows (as in `add_calibration_tokens`).
+        freeze_base: freeze the model's own parameters, if this call patches it.
+        expect: optional ``{"mode": ..., "m": ..., "layers": [...]}`` that every
+            loaded set must match, e.g. to refuse a ``single`` file where a
+            ``layerwise`` one is wanted.
+
+    Returns:
+        The model's `CalibrationTokens`; the last loaded set is active.
+
+    Raises:
+        FileNotFoundError, TokenFileError: the file is missing or invalid.
+        ValueError: the file does not fit the model (block count, width, names).
+    """
+    header, tensors = read_token_file(path)
+    selected = list(header["sets"]) if names is None else list(names)
+    for name in selected:
+        if name not in header["sets"]:
+            raise ValueError(f"names={selected}: {name!r} is not in {str(path)!r}, which has {list(header['sets'])}")
+    rename = dict(rename or {})
+    found = prepare(model, blocks, None)
+    if isinstance(found, CalibrationTokens):
+        num_blocks, dim, taken = found.num_blocks, found.dim, set(found.names)
+    else:
+        num_blocks, dim, taken = len(found.blocks), found.dim, set()
+    if header["num_blocks"] != num_blocks:
+        raise ValueError(
+            f"{str(path)!r} was made for a {header['num_blocks']}-block model ({header['model_class']}); "
+            f"this model has {num_blocks} blocks. Load it into the model it was trained for"
+        )
+    if header["dim"] != dim:
+        raise ValueError(
+            f"{str(path)!r} holds tokens of width {header['dim']} ({header['model_class']}); this model's "
+            f"blocks are {dim} wide. Load it into the model it was trained for"
+        )
+    configs = []
+    for name in selected:
+        new_name = rename.get(name, name)
+        cfg = TokenSetConfig.from_dict({**header["sets"][name].to_dict(), "name": new_name})
+        _check_expected(cfg, expect or {}, path)
+        if new_name in taken:
+            raise ValueError(
+                f"this model already has a token set named {new_name!r}; load with rename={{{name!r}: 'other_name'}}"
+            )
+        taken.add(new_name)
+        configs.append((cfg, tensors[name]))
+    manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
+    for cfg, tensor in configs:
+        manager.insert_set(cfg, tensor)
+    return manager
+
+
+def _check_expected(cfg: TokenSetConfig, expect: dict[str, Any], path: str | PathLike[str]) -> None:
+    unknown = set(expect) - {"mode", "m", "layers"}
+    if unknown:
+        raise ValueError(f"expect= has unknown keys {sorted(unknown)}; use mode, m or layers")
+    actual = {"mode": cfg.mode, "m": cfg.m, "layers": list(cfg.layers)}
+    for key, wanted in expect.items():
+        wanted = list(wanted) if key == "layers" else wanted
+        if actual[key] != wanted:
+            raise ValueError(f"{str(path)!r} set {cfg.name!r} has {key}={actual[key]!r}; expected {key}={wanted!r}")
