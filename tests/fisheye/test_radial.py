@@ -9,7 +9,7 @@ from tokenadapt.fisheye import (
     UnifiedCamera,
     sample_fisheye_cameras,
 )
-from tokenadapt.fisheye.camera import pixel_grid, pixel_rays
+from tokenadapt.fisheye import pixel_grid, pixel_rays
 from tokenadapt.fisheye.radial import radial_grid, radial_rays
 
 _SRC = Pinhole(120.0, 120.0, 79.5, 59.5, 160, 120)

@@ -176,9 +176,7 @@ def test_registry_rejects_duplicates_and_matches_subclasses() -> None:
     assert set(registered_adapters()) >= {"DepthAnythingForDepthEstimation", "DPTForDepthEstimation"}
 
 
-def test_register_a_new_model_family(monkeypatch) -> None:
-    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))  # leave the real registry as it was
-
+def test_register_a_new_model_family() -> None:
     class PlainDepth(nn.Module):
         def __init__(self) -> None:
             super().__init__()
@@ -203,8 +201,12 @@ def test_register_a_new_model_family(monkeypatch) -> None:
             return self.model(pixel_values)
 
     PlainDepth.__name__ = "PlainDepthForTest"
-    adapter = adapter_for(PlainDepth())
-    assert isinstance(adapter, PlainAdapter) and adapter(torch.rand(1, 3, 8, 12)).shape == (1, 8, 12)
+    try:
+        adapter = adapter_for(PlainDepth())
+        assert isinstance(adapter, PlainAdapter) and adapter(torch.rand(1, 3, 8, 12)).shape == (1, 8, 12)
+    finally:
+        base.unregister_adapter("PlainDepthForTest")  # leave the real registry as it was
+    assert "PlainDepthForTest" not in registered_adapters()
 
 
 def test_generic_adapter_needs_blocks_and_patch_for_non_timm_models() -> None:

@@ -4,10 +4,11 @@ Pixel convention (OpenCV): pixel ``(u, v)`` has its centre at coordinate ``(u, v
 ``W`` spans ``[-0.5, W - 0.5]``. Camera frame: ``x`` right, ``y`` down, ``z`` forward.
 """
 
-from tokenadapt.fisheye.camera import Camera, pixel_grid, pixel_rays
+from tokenadapt.fisheye.camera import Camera, pixel_grid
 from tokenadapt.fisheye.depth import depth_to_disparity, disparity_to_depth, raydist_to_zdepth, zdepth_to_raydist
 from tokenadapt.fisheye.kannala_brandt import KannalaBrandt, turning_angle
 from tokenadapt.fisheye.pinhole import Pinhole
+from tokenadapt.fisheye.radial import pixel_rays
 from tokenadapt.fisheye.sampling import sample_fisheye_cameras
 from tokenadapt.fisheye.unified import UnifiedCamera
 from tokenadapt.fisheye.warp import WarpGrid, fisheye_to_perspective, perspective_to_fisheye, warp_grid

@@ -138,28 +138,3 @@ def pixel_grid(width: int, height: int, *, dtype: torch.dtype | None = None,
     v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
                           torch.arange(width, dtype=dtype, device=device), indexing="ij")
     return torch.stack([u, v], -1)
-
-
-def pixel_rays(camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unit rays through every pixel centre: ``(H, W, 3)``, or ``(B, H, W, 3)`` for a batched camera.
-
-    The package's cameras (radial, parameters without gradients) take the 1-D table of ``radial``,
-    within ~1e-9 of ``camera.unproject`` on the valid pixels; invalid pixels get the ray ``(0, 0, 1)``.
-
-    Returns:
-        ``(rays, valid)``, ``valid`` of shape ``(H, W)`` or ``(B, H, W)``.
-
-    >>> from tokenadapt.fisheye import Pinhole
-    >>> rays, valid = pixel_rays(Pinhole.from_fov(90.0, 5, 5))
-    >>> rays[2, 2], bool(valid.all())
-    (tensor([0., 0., 1.]), True)
-    """
-    from tokenadapt.fisheye.radial import radial_rays  # radial imports this module
-
-    fast = radial_rays(camera)  # a 1-D table instead of a per-pixel inverse (Newton for Kannala-Brandt)
-    if fast is not None:
-        return fast
-    grid = pixel_grid(camera.width, camera.height, dtype=camera.dtype, device=camera.device)
-    if camera.batch_shape:
-        grid = grid.expand(camera.batch_shape + grid.shape)
-    return camera.unproject(grid)

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from tokenadapt.fisheye.camera import Camera, pixel_rays
+from tokenadapt.fisheye.camera import Camera
+from tokenadapt.fisheye.radial import pixel_rays
 
 _COS_EPS = 1e-6
 

@@ -28,7 +28,8 @@ from typing import NamedTuple
 
 import torch
 
-from tokenadapt.fisheye.camera import Camera
+from tokenadapt.fisheye.camera import Camera, pixel_grid
+from tokenadapt.fisheye.kannala_brandt import KannalaBrandt
 
 _NODES = 2048  # intervals per camera; the cubic's error is ~1e-15 of R on smooth stretches
 _GRAIN = 32768
@@ -177,8 +178,6 @@ def radial_rays(camera: Camera) -> tuple[torch.Tensor, torch.Tensor] | None:
     azimuth. Rays of invalid pixels are ``(0, 0, 1)``, finite so that masked arithmetic on them keeps
     finite gradients.
     """
-    from tokenadapt.fisheye.kannala_brandt import KannalaBrandt  # kannala_brandt imports camera, as we do
-
     if not getattr(camera, "radial", False):
         return None
     if any(p.requires_grad for p in camera.params().values()):
@@ -256,3 +255,26 @@ def _exact_ratio(src: Camera, dst: Camera, ps: dict[str, torch.Tensor], pd: dict
     if where is None:
         return ratio, alive
     return ratio[row, slot], alive[row, slot]
+
+
+def pixel_rays(camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit rays through every pixel centre: ``(H, W, 3)``, or ``(B, H, W, 3)`` for a batched camera.
+
+    The package's cameras (radial, parameters without gradients) take the 1-D table of ``radial``,
+    within ~1e-9 of ``camera.unproject`` on the valid pixels; invalid pixels get the ray ``(0, 0, 1)``.
+
+    Returns:
+        ``(rays, valid)``, ``valid`` of shape ``(H, W)`` or ``(B, H, W)``.
+
+    >>> from tokenadapt.fisheye import Pinhole
+    >>> rays, valid = pixel_rays(Pinhole.from_fov(90.0, 5, 5))
+    >>> rays[2, 2], bool(valid.all())
+    (tensor([0., 0., 1.]), True)
+    """
+    fast = radial_rays(camera)  # a 1-D table instead of a per-pixel inverse (Newton for Kannala-Brandt)
+    if fast is not None:
+        return fast
+    grid = pixel_grid(camera.width, camera.height, dtype=camera.dtype, device=camera.device)
+    if camera.batch_shape:
+        grid = grid.expand(camera.batch_shape + grid.shape)
+    return camera.unproject(grid)

@@ -33,8 +33,8 @@ import torch
 import torch.nn.functional as F
 
 from tokenadapt.fisheye._checks import check_choice
-from tokenadapt.fisheye.camera import Camera, pixel_rays
-from tokenadapt.fisheye.radial import radial_grid
+from tokenadapt.fisheye.camera import Camera
+from tokenadapt.fisheye.radial import pixel_rays, radial_grid
 
 Mode = Literal["nearest", "bilinear", "masked_bilinear"]
 _MODES = ("nearest", "bilinear", "masked_bilinear")

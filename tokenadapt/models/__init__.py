@@ -5,17 +5,10 @@
 ['DPTForDepthEstimation', 'DepthAnythingForDepthEstimation']
 """
 
-from tokenadapt.models.base import (
-    DepthAdapter,
-    OutputKind,
-    adapter_for,
-    as_adapter,
-    nearest_valid_sizes,
-    register_adapter,
-    registered_adapters,
-)
+from tokenadapt.models.base import DepthAdapter, OutputKind, nearest_valid_sizes, register_adapter
 from tokenadapt.models.generic import GenericAdapter
-from tokenadapt.models.hf import DepthAnythingAdapter, DPTAdapter, load_depth_model
+from tokenadapt.models.hf import DepthAnythingAdapter, DPTAdapter
+from tokenadapt.models.lookup import adapter_for, as_adapter, load_depth_model, registered_adapters
 
 __all__ = [
     "DPTAdapter",

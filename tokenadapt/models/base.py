@@ -20,7 +20,8 @@ Supporting another depth model is one small class::
         def forward_normalized(self, pixel_values):  # (B, 3, H, W) -> (B, h, w)
             return self.model.infer(pixel_values)["depth"][:, 0]
 
-The registry is keyed by the model's class name (walking its MRO, so subclasses match) rather than
+Finding the adapter for a model is `tokenadapt.models.lookup` (it imports the built-in
+adapters, which import this module). The registry is keyed by the model's class name (walking its MRO, so subclasses match) rather than
 by the class object, so registering Hugging Face models never imports ``transformers``.
 """
 
@@ -40,13 +41,15 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 __all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "OUTPUT_KINDS",
     "DepthAdapter",
     "OutputKind",
-    "adapter_for",
-    "as_adapter",
+    "adapter_registry",
     "nearest_valid_sizes",
     "register_adapter",
-    "registered_adapters",
+    "unregister_adapter",
 ]
 
 _REGISTRY: dict[str, type[DepthAdapter]] = {}
@@ -224,55 +227,15 @@ def register_adapter(*model_class_names: str) -> Callable[[A], A]:
     return decorate
 
 
-def registered_adapters() -> dict[str, type[DepthAdapter]]:
-    """A copy of the registry: model class name -> adapter class.
+def unregister_adapter(*model_class_names: str) -> None:
+    """Remove registrations (e.g. a test's own adapter); unknown names raise ``KeyError`` naming them."""
+    unknown = [n for n in model_class_names if n not in _REGISTRY]
+    if unknown:
+        raise KeyError(f"no adapter is registered for {unknown}; registered: {sorted(_REGISTRY)}")
+    for name in model_class_names:
+        del _REGISTRY[name]
 
-    >>> "DepthAnythingForDepthEstimation" in registered_adapters()
-    True
-    """
-    _load_builtin_adapters()
+
+def adapter_registry() -> dict[str, type[DepthAdapter]]:
+    """A copy of what `register_adapter` has registered so far (model class name -> adapter class)."""
     return dict(_REGISTRY)
-
-
-def adapter_for(model: nn.Module, **overrides: Any) -> DepthAdapter:
-    """The registered adapter for ``model``, matched on its class name or a base class's name.
-
-    Args:
-        model: the depth model.
-        **overrides: constructor arguments to replace the family defaults (``patch_size``,
-            ``mean``, ``std``, ``output_kind``); ``None`` values are ignored.
-
-    Raises:
-        TypeError: no adapter is registered; the message names the class and the supported ones.
-    """
-    _load_builtin_adapters()
-    for klass in type(model).__mro__:
-        if klass.__name__ in _REGISTRY:
-            kwargs = {k: v for k, v in overrides.items() if v is not None}
-            return _REGISTRY[klass.__name__].from_model(model, **kwargs)
-    raise TypeError(
-        f"no depth adapter is registered for {type(model).__name__}; supported: "
-        f"{', '.join(sorted(_REGISTRY))}. For your own model use "
-        "tokenadapt.models.GenericAdapter(model, forward=..., blocks=..., patch_size=...), "
-        "or register one with @register_adapter"
-    )
-
-
-def as_adapter(model: DepthAdapter | nn.Module | str) -> DepthAdapter:
-    """Accept an adapter, a model (see :func:`adapter_for`) or a local checkpoint directory."""
-    if isinstance(model, DepthAdapter):
-        return model
-    if isinstance(model, nn.Module):
-        return adapter_for(model)
-    if isinstance(model, (str, bytes)) or hasattr(model, "__fspath__"):
-        from tokenadapt.models.hf import load_depth_model
-
-        return load_depth_model(model)
-    raise TypeError(
-        f"expected a DepthAdapter, a torch.nn.Module or a checkpoint directory, got {type(model).__name__}"
-    )
-
-
-def _load_builtin_adapters() -> None:
-    # The built-ins register on import; importing here keeps base.py free of a cycle.
-    import tokenadapt.models.hf  # noqa: F401

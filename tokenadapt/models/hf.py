@@ -1,7 +1,7 @@
 """Adapters for Hugging Face depth models: Depth Anything (V1, V2, relative and metric) and DPT/MiDaS.
 
 Nothing here imports ``transformers`` at import time: the adapters only read a model's ``config``
-and submodules, and :func:`load_depth_model` imports it when called.
+and submodules; `tokenadapt.models.load_depth_model` imports it when called.
 
 DPT (MiDaS v3 DPT-Large and DPT-Hybrid) runs its encoder block by block instead of through
 ``DPTForDepthEstimation.forward``, which only reshapes square token grids and, for the hybrid,
@@ -23,12 +23,10 @@ from tokenadapt.models.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     DepthAdapter,
-    OutputKind,
-    adapter_for,
     register_adapter,
 )
 
-__all__ = ["DPTAdapter", "DepthAnythingAdapter", "load_depth_model"]
+__all__ = ["DPTAdapter", "DepthAnythingAdapter"]
 
 _HALF = (0.5, 0.5, 0.5)  # MiDaS v3 / DPT normalization
 
@@ -135,64 +133,3 @@ class DPTAdapter(DepthAdapter):
         grid = (pixel_values.shape[-2] // self.patch_size, pixel_values.shape[-1] // self.patch_size)
         features = model.neck(features, *grid)
         return model.head(features)  # (B, h, w)
-
-
-def _require_transformers() -> Any:
-    try:
-        import transformers
-    except ImportError as err:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "loading Hugging Face depth models needs transformers; install it with "
-            "pip install 'tokenadapt[hf]'"
-        ) from err
-    return transformers
-
-
-def _normalization(path: Path) -> dict[str, tuple[float, float, float]]:
-    file = path / "preprocessor_config.json"
-    if not file.is_file():
-        return {}
-    config = json.loads(file.read_text())
-    found = {k: tuple(float(v) for v in config[f"image_{k}"])
-             for k in ("mean", "std") if isinstance(config.get(f"image_{k}"), list)}
-    return found  # type: ignore[return-value]
-
-
-def load_depth_model(
-    path: str | os.PathLike[str],
-    *,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype | None = None,
-    output_kind: OutputKind | None = None,
-) -> DepthAdapter:
-    """Load a Hugging Face depth checkpoint from a local directory (never the hub) as an adapter.
-
-    The model is put in eval mode. Input normalization comes from ``preprocessor_config.json``
-    when the directory has one, else from the model family's defaults.
-
-    Args:
-        path: a directory written by ``save_pretrained`` (``config.json`` and weights).
-        device: where to put the model; ``None`` leaves it on the CPU.
-        dtype: parameter dtype, e.g. ``torch.float16``; ``None`` keeps the checkpoint's.
-        output_kind: override the adapter's ``"disparity"`` / ``"depth"`` (e.g. for a DPT
-            checkpoint fine-tuned to metric depth).
-
-    Raises:
-        FileNotFoundError: ``path`` is not a directory with a ``config.json``.
-        ImportError: transformers is missing (install ``tokenadapt[hf]``).
-    """
-    root = Path(path)
-    if not (root / "config.json").is_file():
-        raise FileNotFoundError(
-            f"{str(path)!r} is not a model directory with a config.json; tokenadapt loads checkpoints "
-            "only from disk. Download one first, e.g. `hf download depth-anything/Depth-Anything-V2-Small-hf "
-            "--local-dir ./da2-small`, and pass that directory"
-        )
-    transformers = _require_transformers()
-    model = transformers.AutoModelForDepthEstimation.from_pretrained(
-        str(root), local_files_only=True, **({"dtype": dtype} if dtype is not None else {})
-    )
-    model.eval()
-    if device is not None:
-        model.to(device)
-    return adapter_for(model, output_kind=output_kind, **_normalization(root))

@@ -23,7 +23,8 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from tokenadapt.models.base import DepthAdapter, as_adapter
+from tokenadapt.models.base import DepthAdapter
+from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe._io import atomic_write, save_json
 from tokenadapt.recipe._tokens import base_model, check_token_files, with_token_file
 from tokenadapt.recipe.align import ALIGNMENTS, Alignment, align, default_alignment

@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tokenadapt.models.base import DepthAdapter, OutputKind, as_adapter
+from tokenadapt.models.base import DepthAdapter, OutputKind
+from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe._io import save_npy, save_png
 from tokenadapt.recipe._tokens import check_token_files, with_token_file
 from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image

@@ -34,7 +34,8 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
-from tokenadapt.models.base import DepthAdapter, as_adapter
+from tokenadapt.models.base import DepthAdapter
+from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe._io import atomic_write, save_json
 from tokenadapt.recipe._lean import lean_frozen_convs, restore_convs
 from tokenadapt.recipe._teacher_cache import TeacherCache
