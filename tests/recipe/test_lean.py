@@ -5,8 +5,8 @@ import torch
 from torch import nn
 
 from recipe_helpers import tiny_depth_anything
-from tokenadapt.recipe._lean import _LeanConvForward, lean_frozen_convs, restore_convs
-from tokenadapt.recipe.train import TrainConfig, _Run, train_tokens
+from tokenadapt.recipe.lean import LeanConvForward, lean_frozen_convs, restore_convs
+from tokenadapt.recipe import TrainConfig, TrainingRun, train_tokens
 
 
 CONVS = {
@@ -53,11 +53,11 @@ def test_engages_only_for_frozen_weights_on_the_gradient_path():
 def test_same_token_gradients_less_saved_and_restored_after_training(tmp_path):
     def token_grad(lean):
         adapter = tiny_depth_anything()
-        run = _Run(adapter, [None] * 2, TrainConfig(batch_size=2, size=(28, 28), m=4, lean_convs=lean), tmp_path)
+        run = TrainingRun(adapter, [None] * 2, TrainConfig(batch_size=2, size=(28, 28), m=4, lean_convs=lean), tmp_path)
         x = torch.rand(2, 3, 28, 28, generator=torch.Generator().manual_seed(0))
         loss = run.loss(x)
         loss.backward()
-        n_lean = sum(isinstance(vars(m).get("forward"), _LeanConvForward) for m in adapter.model.modules())
+        n_lean = sum(isinstance(vars(m).get("forward"), LeanConvForward) for m in adapter.model.modules())
         run.close()
         left = sum("forward" in vars(m) for m in adapter.model.modules() if isinstance(m, nn.Conv2d))
         return run.params[0].grad.clone(), n_lean, left

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from recipe_helpers import tiny_depth_anything
-from tokenadapt.recipe._teacher_cache import TeacherCache
-from tokenadapt.recipe.train import TrainConfig, _Run
+from tokenadapt.recipe.teacher_cache import TeacherCache
+from tokenadapt.recipe import TrainConfig, TrainingRun
 
 
 class Counting:
@@ -64,7 +64,7 @@ def test_trainer_loss_is_the_same_with_a_warm_cache(tmp_path, method):
     x = torch.rand(2, 3, 28, 28, generator=torch.Generator().manual_seed(0))
     losses = {}
     for gb in (0.0, 0.01):
-        run = _Run(tiny_depth_anything(), [None] * 2, TrainConfig(batch_size=2, size=(28, 28), m=2, method=method,
+        run = TrainingRun(tiny_depth_anything(), [None] * 2, TrainConfig(batch_size=2, size=(28, 28), m=2, method=method,
                                                                   teacher_cache_gb=gb), tmp_path)
         losses[gb] = [float(run.loss(x).detach()) for _ in range(2)]  # the second call reads the cache
         if gb:

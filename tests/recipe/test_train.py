@@ -16,7 +16,7 @@ from torch.utils.data import TensorDataset
 import tokenadapt as ta
 from tokenadapt.recipe.loss import masked_loss
 from tokenadapt.models import GenericAdapter
-from tokenadapt.recipe.train import TrainConfig, TrainingError, train_tokens
+from tokenadapt.recipe import TrainConfig, TrainingError, train_tokens
 
 
 class _TinyDepth(nn.Module):

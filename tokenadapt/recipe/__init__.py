@@ -9,9 +9,12 @@ from tokenadapt.recipe.data import DatasetMeta, DepthDataset, ImageFolder, as_im
 from tokenadapt.recipe.evaluate import EvalReport, evaluate, evaluate_adapter
 from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, depth_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.predict import colorize, infer, predict
-from tokenadapt.recipe.train import TrainConfig, TrainResult, TrainingError, train_tokens
+from tokenadapt.recipe.config import DEFAULT_SOURCE_FOV, TrainConfig
+from tokenadapt.recipe.run import TrainingError, TrainingRun
+from tokenadapt.recipe.train import TrainResult, train_tokens
 
 __all__ = [
+    "DEFAULT_SOURCE_FOV",
     "METRIC_NAMES",
     "DatasetMeta",
     "DepthDataset",
@@ -20,6 +23,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "TrainingError",
+    "TrainingRun",
     "align",
     "as_image_dataset",
     "batch_metrics",

@@ -25,8 +25,8 @@ from torch.utils.data import Dataset
 
 from tokenadapt.models.base import DepthAdapter
 from tokenadapt.models.lookup import as_adapter
-from tokenadapt.recipe._io import atomic_write, save_json
-from tokenadapt.recipe._tokens import base_model, check_token_files, with_token_file
+from tokenadapt.recipe.files import atomic_write, save_json
+from tokenadapt.recipe.token_files import base_model, check_token_files, with_token_file
 from tokenadapt.recipe.align import ALIGNMENTS, Alignment, align, default_alignment
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset
 from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, mean_metrics, valid_mask
@@ -309,7 +309,7 @@ def _write(out: Path, report: EvalReport, figures: dict[str, dict[str, Any]]) ->
 
     save_json(out / "metrics.json", report.to_dict())
     text = report.to_markdown()
-    atomic_write(out / "metrics.md", lambda f: f.write(text.encode()))
+    atomic_write(out / "metrics.md", lambda f: f.write(text.encode()), mkdir=True)
     for stem, sample in figures.items():
         save_comparison(out / "figures" / f"{stem}.png", sample["image"], sample["gt"], sample["valid"],
                         sample["preds"], title=stem)

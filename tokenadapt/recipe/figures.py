@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tokenadapt.recipe._io import atomic_write
+from tokenadapt.recipe.files import atomic_write
 
 __all__ = ["save_comparison"]
 
@@ -71,4 +71,4 @@ def save_comparison(
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
-    return atomic_write(path, lambda f: f.write(buffer.getvalue()))
+    return atomic_write(path, lambda f: f.write(buffer.getvalue()), mkdir=True)

@@ -18,8 +18,8 @@ from torch import nn
 
 from tokenadapt.models.base import DepthAdapter, OutputKind
 from tokenadapt.models.lookup import as_adapter
-from tokenadapt.recipe._io import save_npy, save_png
-from tokenadapt.recipe._tokens import check_token_files, with_token_file
+from tokenadapt.recipe.files import save_npy, save_png
+from tokenadapt.recipe.token_files import check_token_files, with_token_file
 from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image
 
 __all__ = ["colorize", "infer", "predict"]

@@ -1,41 +1,29 @@
-"""Atomic file writes: write to a temporary file beside the target, then ``os.replace`` it."""
+"""The recipe's output files (JSON, ``.npy``, PNG), each written atomically with the core's
+`tokenadapt._atomic.atomic_write`, creating the target's folder first."""
 
 from __future__ import annotations
 
 import json
 import os
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import Any
 
 import numpy as np
 
-from tokenadapt._atomic import atomic_write as _atomic_write
+from tokenadapt._atomic import atomic_write
 
 __all__ = ["atomic_write", "save_json", "save_npy", "save_png"]
-
-
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
-    """`tokenadapt._atomic.atomic_write`, creating the target's folder first.
-
-    >>> import tempfile, pathlib
-    >>> target = pathlib.Path(tempfile.mkdtemp()) / "new" / "a.txt"
-    >>> atomic_write(target, lambda f: f.write(b"ok")).read_bytes()
-    b'ok'
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    return _atomic_write(target, write)
 
 
 def save_json(path: str | os.PathLike[str], data: Any) -> Path:
     """Write ``data`` as indented JSON (NaN written as ``null``)."""
     text = json.dumps(_no_nan(data), indent=2, sort_keys=False) + "\n"
-    return atomic_write(path, lambda f: f.write(text.encode()))
+    return atomic_write(path, lambda f: f.write(text.encode()), mkdir=True)
 
 
 def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     """Write one array as ``.npy``."""
-    return atomic_write(path, lambda f: np.save(f, array))
+    return atomic_write(path, lambda f: np.save(f, array), mkdir=True)
 
 
 def save_png(path: str | os.PathLike[str], array: np.ndarray) -> Path:
@@ -43,7 +31,7 @@ def save_png(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     from PIL import Image
 
     image = Image.fromarray(array)
-    return atomic_write(path, lambda f: image.save(f, format="PNG"))
+    return atomic_write(path, lambda f: image.save(f, format="PNG"), mkdir=True)
 
 
 def _no_nan(value: Any) -> Any:

@@ -51,7 +51,7 @@ class _FrozenConv(torch.autograd.Function):
         return F.conv_transpose2d(grad, weight, None, stride, padding, extra, groups, dilation), *([None] * 8)
 
 
-class _LeanConvForward:
+class LeanConvForward:
     """The instance ``forward`` of a lean convolution (a callable object, so it is found and removed by type)."""
 
     def __init__(self, conv: nn.Conv2d | nn.ConvTranspose2d) -> None:
@@ -85,12 +85,12 @@ def lean_frozen_convs(model: nn.Module) -> list[nn.Module]:
     """
     patched = [m for m in model.modules() if _eligible(m)]
     for module in patched:
-        object.__setattr__(module, "forward", _LeanConvForward(module))
+        object.__setattr__(module, "forward", LeanConvForward(module))
     return patched
 
 
 def restore_convs(modules: list[nn.Module]) -> None:
     """Remove the lean forwards that ``lean_frozen_convs`` installed; the modules are as before."""
     for module in modules:
-        if isinstance(vars(module).get("forward"), _LeanConvForward):
+        if isinstance(vars(module).get("forward"), LeanConvForward):
             del vars(module)["forward"]

@@ -1,0 +1,118 @@
+"""`TrainConfig`: every option of a training run, declared once.
+
+Each field carries its help text (and, where the flag differs from the field name, its
+command-line spelling) in the field's metadata; `tokenadapt train` is generated from these
+fields, and choices come from the `Literal` types. A new option is one line here.
+
+Flags are chosen so that ``torchrun ... -m tokenadapt train <flags>`` never confuses them with
+torchrun's own options (no flag is a prefix of one of torchrun's; ``tests/recipe/test_cli.py``
+checks every flag against torchrun's parser).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from tokenadapt._dataclass import strict_from_dict
+from tokenadapt.config import DEFAULT_M, Mode, check_token_options, normalize_layers
+from tokenadapt.recipe.loss import LOSSES, LossKind
+
+__all__ = ["DEFAULT_SOURCE_FOV", "TrainConfig", "option"]
+
+# The horizontal FOV (degrees) of the perspective training images when the caller does not know
+# better; the paper trains on NYUv2 / Hypersim / Waymo front cameras, 55-65 degrees wide.
+DEFAULT_SOURCE_FOV = 60.0
+
+_TUPLES = ("betas", "size", "layers", "coeff_range", "fov_range")
+
+
+def option(default: Any, help: str, *, flag: str | None = None, aliases: tuple[str, ...] = (),
+           cli: bool = True) -> Any:
+    """A dataclass field with its command-line description.
+
+    Args:
+        default: the field's default (the only place it is written).
+        help: one line for ``--help``.
+        flag: the long flag, if not ``--`` + the field name with ``-`` for ``_``.
+        aliases: more flags for the same option.
+        cli: False for options the command line does not offer.
+    """
+    return field(default=default, metadata={"help": help, "flag": flag, "aliases": aliases, "cli": cli})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run depends on; saved in checkpoints and in the token file's metadata."""
+
+    steps: int = option(1000, "optimizer steps in total (a resumed run continues up to this)")
+    batch_size: int = option(8, "images per step, per process")
+    lr: float = option(1e-4, "Adam learning rate (paper: 1e-4)")
+    betas: tuple[float, float] = option((0.9, 0.999), "Adam betas (paper: 0.9, 0.999)", cli=False)
+    size: tuple[int, int] = option((518, 518), "training size H or HxW (paper: 518)")
+    m: int = option(DEFAULT_M, "calibration tokens per block (paper: 8)",
+                    flag="--tokens-per-block", aliases=("--num-tokens",))  # never --m: torchrun reads it
+    layers: tuple[int, ...] | None = option(None, "block indices that get tokens, e.g. 0,1,-1 (default: every block)")
+    mode: Mode = option("layerwise", "layerwise: a set per block (paper); single: one set carried on; shared: one re-used")
+    init_std: float = option(0.02, "standard deviation of the tokens' normal init")
+    loss: LossKind = option("log_l1", "log_l1 (paper Eq. 3) or l1")
+    loss_frame: Literal["perspective", "fisheye"] = option(
+        "perspective", "compare in the perspective frame (undo the warp; paper) or warp the teacher to fisheye")
+    supervised: bool = option(False, "ground-truth depth as the target (needs a dataset with depth)")
+    method: Literal["tokens", "finetune"] = option("tokens", "tokens, or finetune: the full fine-tuning baseline")
+    source_fov: float = option(DEFAULT_SOURCE_FOV, "horizontal FOV (degrees) of the perspective training images")
+    camera_kind: Literal["paper", "fov"] = option(
+        "paper", "random fisheye cameras: paper (k1..k4 uniform in --coeff-range) or fov (FOV uniform in --fov-range)")
+    coeff_range: tuple[float, float] = option((-1.0, -0.01), "k1..k4 range for --camera-kind paper")
+    fov_range: tuple[float, float] = option((120.0, 200.0), "FOV range (degrees) for --camera-kind fov")
+    fit: Literal["fill", "fit"] = option("fill", "fisheye focal length: fill the frame or fit the whole source")
+    amp: Literal["none", "bf16", "fp16"] = option("none", "autocast dtype (fp16 needs CUDA)")
+    lean_convs: bool = option(True, "frozen convolutions save only their weight (same gradients, less memory)", cli=False)
+    teacher_cache_gb: float = option(
+        0.0, "keep teacher predictions between epochs, up to this many GiB per process (1 MiB per 518x518 image)")
+    num_workers: int = option(0, "data-loading processes (use 2-8 on a GPU machine)", aliases=("--workers",))
+    log_every: int = option(10, "steps between log.jsonl records")
+    checkpoint_every: int = option(200, "steps between checkpoints")
+    seed: int = option(0, "seed of the token init, the data order and the random cameras")
+    set_name: str = option("default", "name of the token set in the file")
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r}; expected an int >= 1")
+        if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
+            raise ValueError(f"num_workers={self.num_workers!r}; expected an int >= 0")
+        check_token_options(self.set_name, self.mode, self.m, "normal", self.init_std)
+        if self.layers is not None:
+            normalize_layers(self.layers, None)  # types, emptiness, duplicates; the range once the model is known
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss={self.loss!r}; use one of {list(LOSSES)}")
+        choices = {"loss_frame": ("perspective", "fisheye"), "method": ("tokens", "finetune"),
+                   "amp": ("none", "bf16", "fp16"), "camera_kind": ("paper", "fov"), "fit": ("fill", "fit")}
+        for name, options in choices.items():
+            if getattr(self, name) not in options:
+                raise ValueError(f"{name}={getattr(self, name)!r}; use one of {list(options)}")
+        if not (isinstance(self.teacher_cache_gb, (int, float)) and self.teacher_cache_gb >= 0):
+            raise ValueError(f"teacher_cache_gb={self.teacher_cache_gb!r}; expected GiB >= 0 (0 turns the cache off)")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr={self.lr!r}; expected a finite learning rate > 0 (paper: 1e-4)")
+        if not 0 < self.source_fov < 180:
+            raise ValueError(f"source_fov={self.source_fov!r}; expected a pinhole FOV in (0, 180) degrees")
+        self._check_range("fov_range", self.fov_range, 0.0, 360.0)
+        self._check_range("coeff_range", self.coeff_range, -math.inf, math.inf)
+        if len(self.size) != 2 or not all(isinstance(s, int) and s > 0 for s in self.size):
+            raise ValueError(f"size={self.size!r}; expected (height, width) in pixels, e.g. (518, 518)")
+
+    @staticmethod
+    def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
+        if len(value) != 2 or not low <= value[0] <= value[1] <= high:
+            raise ValueError(f"{name}={tuple(value)!r}; expected (low, high) with {low} <= low <= high <= {high}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        return strict_from_dict(cls, data, what="training options", tuples=_TUPLES)

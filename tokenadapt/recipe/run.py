@@ -1,0 +1,276 @@
+"""One training run's state: the model with its tokens (or the fine-tuned weights), the
+optimizer, the random streams, the position in the data, and its checkpoint.
+
+The step (paper Sec. 3.2), for a batch of perspective images ``I`` ``(B, 3, H, W)``:
+
+1. teacher: ``d~ = h(I)`` with the tokens off (the same model: no second copy in memory);
+2. a random Kannala-Brandt camera per sample, and ``T∘I``, the synthesized fisheye image;
+3. student: ``d^ = h(T∘I; Φ)`` with the tokens on;
+4. ``T⁻¹∘d^`` back in the perspective frame, loss = mean over valid pixels of
+   ``log(|d~ - T⁻¹∘d^| + 1)`` (Eq. 3). Ablations: ``loss="l1"``; ``loss_frame="fisheye"``
+   (warp the teacher instead, supplement Sec. A); ``supervised=True`` (ground-truth depth
+   as the target, supplement).
+
+Under ``torchrun`` each rank trains on its own shard; token gradients are all-reduced so every
+rank holds identical tokens after every step; only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+
+from tokenadapt.attach import add_calibration_tokens
+from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
+from tokenadapt.models.base import DepthAdapter
+from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.lean import lean_frozen_convs, restore_convs
+from tokenadapt.recipe.teacher_cache import TeacherCache
+from tokenadapt.recipe.config import TrainConfig
+from tokenadapt.recipe.loss import masked_loss
+from tokenadapt.tokens import get_calibration_tokens
+
+__all__ = ["TrainingError", "TrainingRun", "fit_scale_shift"]
+
+
+class TrainingError(RuntimeError):
+    """Training stopped (NaN loss); the last good checkpoint is kept."""
+
+
+class TrainingRun:
+    """The state of one run: model, optimizer, random streams, position in the data.
+
+    `train_tokens` drives it; benchmarks and tests may drive it step by step::
+
+        run = TrainingRun(adapter, data, TrainConfig(steps=10), out_dir)
+        loss = run.train_step(next(run.batches()))
+        run.close()  # undoes what the run installed (lean convolutions); the tokens stay
+
+    Args:
+        adapter: the depth model.
+        data: the training images (see `train_tokens`).
+        cfg: the run's options.
+        out_dir: where checkpoints go (the folder must exist).
+    """
+
+    def __init__(self, adapter: DepthAdapter, data: Dataset, cfg: TrainConfig, out_dir: Path) -> None:
+        self.adapter, self.data, self.cfg, self.out_dir = adapter, data, cfg, out_dir
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+        height, width = cfg.size
+        adapter.check_size(height, width)
+        # The source camera in the two forms a step needs: float64 on the CPU for the camera
+        # sampler, float32 on the model's device for the warps (built once, not per step).
+        self.source_cpu = Pinhole.from_fov(cfg.source_fov, width, height).to(device="cpu", dtype=torch.float64)
+        self.source = self.source_cpu.to(adapter.device, torch.float32)
+        self.model = adapter.model
+        if cfg.method == "tokens":
+            tokens = get_calibration_tokens(self.model)
+            if tokens is None or cfg.set_name not in tokens.names:
+                gen = torch.Generator().manual_seed(cfg.seed)
+                tokens = add_calibration_tokens(
+                    self.model, layers=list(cfg.layers) if cfg.layers is not None else None, m=cfg.m, mode=cfg.mode,
+                    name=cfg.set_name, blocks=adapter.blocks, init_std=cfg.init_std, generator=gen,
+                )
+            tokens.use(cfg.set_name)
+            # Removed again by close(): the user's model leaves training as it came, plus tokens.
+            self.lean = lean_frozen_convs(self.model) if cfg.lean_convs else []
+            self.tokens = tokens
+            self.params = tokens.parameters_of(cfg.set_name)
+            self.teacher = None
+        else:
+            self.tokens, self.lean = None, []
+            # The teacher must stay the original model while the student's weights move.
+            self.teacher = copy.deepcopy(adapter)
+            self.teacher.model.requires_grad_(False).eval()
+            self.params = [p for p in self.model.parameters()]
+            for p in self.params:
+                p.requires_grad_(True)
+        self.teacher_cache = TeacherCache(int(cfg.teacher_cache_gb * 2**30)) if cfg.teacher_cache_gb > 0 else None
+        self._broadcast_params()
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, betas=cfg.betas)
+        self.step = 0
+        self.epoch, self.position = 0, 0  # position: batches of this epoch already used
+        self.history: list[dict[str, float]] = []
+        self.order = self._epoch_order()
+
+    def close(self) -> None:
+        """Undo what the run installed on the model (lean convolutions); the tokens stay."""
+        restore_convs(self.lean)
+        self.lean = []
+
+    # ---------------------------------------------------------------- data
+    def _epoch_order(self) -> list[int]:
+        """This rank's share of a fresh permutation, identical on every rank."""
+        gen = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.epoch)
+        perm = torch.randperm(len(self.data), generator=gen).tolist()  # type: ignore[arg-type]
+        per_rank = len(perm) // self.world
+        if per_rank < self.cfg.batch_size:
+            raise ValueError(
+                f"{len(perm)} training images for {self.world} process(es) at batch_size={self.cfg.batch_size}: "
+                "each process needs at least one full batch; add images or lower batch_size"
+            )
+        return perm[self.rank * per_rank : (self.rank + 1) * per_rank]
+
+    def batches(self) -> Iterator[Any]:
+        """Batches from the current position on, epoch after epoch (resumable)."""
+        bs = self.cfg.batch_size
+        while True:
+            chunks = [self.order[i : i + bs] for i in range(0, len(self.order) - bs + 1, bs)]
+            loader = DataLoader(self.data, batch_sampler=chunks[self.position :], num_workers=self.cfg.num_workers)
+            for batch in loader:
+                self.position += 1
+                yield batch
+            self.epoch, self.position = self.epoch + 1, 0
+            self.order = self._epoch_order()
+
+    # ---------------------------------------------------------------- step
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.cfg.amp == "none":
+            return contextlib.nullcontext()
+        device = self.adapter.device.type
+        if self.cfg.amp == "fp16" and device != "cuda":
+            raise ValueError("amp='fp16' needs a CUDA device; use amp='bf16' on CPU")
+        return torch.autocast(device, dtype=torch.bfloat16 if self.cfg.amp == "bf16" else torch.float16)
+
+    def _target(self, batch: Any, images: torch.Tensor, teacher_pred: torch.Tensor) -> torch.Tensor:
+        if not self.cfg.supervised:
+            return teacher_pred
+        if not isinstance(batch, dict) or "depth" not in batch:
+            raise ValueError("supervised=True needs dataset items with a 'depth' entry (z-depth in metres)")
+        depth = batch["depth"].to(images)
+        if self.adapter.output_kind == "depth":
+            return depth
+        # Ground truth in the model's own units: 1/depth, scale-and-shift fitted to the teacher.
+        valid = depth > 0
+        disparity = torch.where(valid, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
+        return fit_scale_shift(disparity, teacher_pred, valid)
+
+    def _teacher_predict(self, images: torch.Tensor) -> torch.Tensor:
+        """The frozen model on perspective images ``(B, 3, H, W)`` -> ``(B, H, W)`` float32, no grad."""
+        if self.tokens is not None:
+            with self.tokens.disabled():
+                return self.adapter(images).float()
+        return self.teacher(images).float()
+
+    def loss(self, batch: Any) -> torch.Tensor:
+        raw = batch["image"] if isinstance(batch, dict) else batch
+        images = raw.to(self.adapter.device, self.adapter.dtype)  # (B, 3, H, W)
+        # The camera stream is a pure function of (seed, rank, step): resume is exact on every rank.
+        gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.rank * 10_007 + self.step)
+        cameras = sample_fisheye_cameras(
+            images.shape[0], self.source_cpu, gen,
+            kind=self.cfg.camera_kind, coeff_range=self.cfg.coeff_range, fov_range=self.cfg.fov_range, fit=self.cfg.fit,
+        ).to(images.device, torch.float32)
+        source = self.source
+        fisheye, fish_valid = perspective_to_fisheye(images, source, cameras)  # (B, 3, H, W), (B, H, W)
+        with torch.no_grad(), self._autocast():
+            if self.teacher_cache is None:
+                teacher = self._teacher_predict(images)  # (B, H, W)
+            else:  # keyed by the loader's tensor, so a CUDA run hashes no device copy
+                teacher = self.teacher_cache.predict(images, self._teacher_predict, key_images=raw)
+        target = self._target(batch, images, teacher)
+        with self._autocast():
+            student = self.adapter(fisheye).float()  # (B, H, W), fisheye frame
+        if self.cfg.loss_frame == "perspective":
+            pred, valid = fisheye_to_perspective(student, cameras, source, valid=fish_valid)
+        else:
+            target, t_valid = perspective_to_fisheye(target[:, None], source, cameras, mode="nearest")
+            target, pred, valid = target[:, 0], student, fish_valid & t_valid
+        return masked_loss(pred, target, valid, self.cfg.loss)
+
+    def train_step(self, batch: Any) -> float:
+        if self.cfg.method == "finetune":
+            self.model.train()
+        # Free last step's gradients before the forward: fine-tuning would otherwise hold a
+        # second copy of the weights' size through it (+5% peak memory, benchmarks/train_cost.py).
+        self.optimizer.zero_grad(set_to_none=True)
+        loss = self.loss(batch)
+        loss.backward()
+        self._all_reduce_grads()
+        value = float(loss.detach())
+        if self.world > 1:
+            t = torch.tensor([value], device=loss.device)
+            dist.all_reduce(t)
+            value = float(t) / self.world
+        if not math.isfinite(value):
+            raise TrainingError(
+                f"loss is {value} at step {self.step + 1}; stopped without updating. The last good "
+                f"checkpoint is in {self.out_dir}. Lower lr (now {self.cfg.lr}) or use amp='none'"
+            )
+        self.optimizer.step()
+        self.step += 1
+        return value
+
+    def _all_reduce_grads(self) -> None:
+        if self.world == 1:
+            return
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
+        flat = torch.cat([g.reshape(-1) for g in grads])  # one collective for all tokens
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for p, g in zip(self.params, grads):
+            p.grad = flat[offset : offset + g.numel()].view_as(g).clone()
+            offset += g.numel()
+
+    def _broadcast_params(self) -> None:
+        if self.world > 1:
+            for p in self.params:
+                dist.broadcast(p.data, src=0)
+
+    # ---------------------------------------------------------- checkpoints
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / "checkpoint.pt"
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "step": self.step, "epoch": self.epoch, "position": self.position,
+            "config": json.dumps(self.cfg.to_dict()),
+            "params": [p.detach().cpu() for p in self.params],
+            "optimizer": self.optimizer.state_dict(),
+            "history": json.dumps(self.history),
+            "world": self.world,
+        }
+
+    def save_checkpoint(self) -> None:
+        if self.rank == 0:
+            atomic_write(self.checkpoint_path, lambda f: torch.save(self.state(), f))
+
+    def load_checkpoint(self) -> None:
+        # weights_only=True: tensors and plain containers only, never code.
+        state = torch.load(self.checkpoint_path, map_location="cpu", weights_only=True)
+        saved = TrainConfig.from_dict(json.loads(state["config"]))
+        if replace(saved, steps=self.cfg.steps, num_workers=self.cfg.num_workers) != self.cfg:
+            diff = {k: (v, getattr(self.cfg, k)) for k, v in saved.to_dict().items() if getattr(self.cfg, k) != v}
+            raise ValueError(f"--resume with different options {diff} (saved, now); resume with the saved ones")
+        if state["world"] != self.world:
+            raise ValueError(f"checkpoint was written by {state['world']} process(es); resume with the same count")
+        with torch.no_grad():
+            for p, saved_p in zip(self.params, state["params"]):
+                p.copy_(saved_p)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step, self.epoch, self.position = state["step"], state["epoch"], state["position"]
+        self.order = self._epoch_order()
+        self.history = json.loads(state["history"])
+
+
+def fit_scale_shift(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Per image, ``a·x + b`` least-squares closest to ``y`` on valid pixels. ``(B, H, W)``."""
+    w = valid.to(x.dtype)
+    n = w.sum((1, 2)).clamp_min(1)
+    mx, my = (x * w).sum((1, 2)) / n, (y * w).sum((1, 2)) / n
+    cov = ((x - mx[:, None, None]) * (y - my[:, None, None]) * w).sum((1, 2))
+    var = ((x - mx[:, None, None]) ** 2 * w).sum((1, 2)).clamp_min(1e-12)
+    a = cov / var
+    return a[:, None, None] * x + (my - a * mx)[:, None, None]
