@@ -7,12 +7,16 @@ Run ``tokenadapt <command> --help`` for each command's options, or
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
+import typing
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-from tokenadapt import __version__
+from tokenadapt._version import __version__
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -30,41 +34,66 @@ def _layers(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"layers {text!r}: expected comma-separated ints, e.g. 0,1,-1") from None
 
 
+def _flags(f: dataclasses.Field[Any]) -> list[str]:
+    return [f.metadata.get("flag") or "--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ())]
+
+
+def _option_kwargs(name: str, hint: Any, default: Any) -> dict[str, Any]:
+    """argparse keywords for a config field of type `hint` (from the dataclass annotations)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if origin is typing.Literal:
+        return {"choices": list(args)}
+    if name == "size":
+        return {"type": _size, "metavar": "H[xW]"}
+    if name == "layers":
+        return {"type": _layers, "metavar": "I,J,..."}
+    if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
+        return {"type": args[0], "nargs": 2, "metavar": ("LOW", "HIGH")}
+    if hint in (int, float, str):
+        return {"type": hint}
+    raise TypeError(f"TrainConfig.{name}: no command-line form for {hint!r}; give it cli=False or a parser here")
+
+
+def add_config_options(parser: argparse.ArgumentParser, config: type[Any]) -> None:
+    """One flag per field of the dataclass `config` whose metadata offers it (see `recipe.config.option`)."""
+    hints = typing.get_type_hints(config)
+    group = parser.add_argument_group(f"{config.__name__} options")
+    for f in dataclasses.fields(config):
+        if not f.metadata.get("cli", False):
+            continue
+        kwargs = _option_kwargs(f.name, hints[f.name], f.default)
+        default, text = f.default, f.metadata["help"]
+        if "default" not in text and kwargs.get("action") is None:  # BooleanOptionalAction adds its own
+            shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+            text = f"{text} (default: {shown})"
+        group.add_argument(*_flags(f), dest=f.name, default=default, help=text, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace, config: type[Any]) -> Any:
+    """The dataclass `config` built from the flags `add_config_options` added."""
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(config) if f.metadata.get("cli", False)}
+    return config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
 def _train_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train calibration tokens self-supervised on perspective images",
+    from tokenadapt.recipe.config import TrainConfig
+
+    p = sub.add_parser("train", help="train calibration tokens self-supervised on perspective images", allow_abbrev=False,
                        description="Train calibration tokens: teacher = the model on perspective images (tokens off), "
                        "student = the model with tokens on synthetic fisheye images, loss after undoing the warp (Eq. 3).")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder (save_pretrained layout)")
     p.add_argument("--data", required=True, help="folder of perspective images (searched recursively, jpg/png)")
     p.add_argument("--out", required=True, help="run folder: checkpoint, log.jsonl, loss.png, tokens.safetensors")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=8, help="per process (default 8)")
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (paper: 1e-4)")
-    p.add_argument("--size", type=_size, default=(518, 518), help="training size H or HxW (default 518)")
-    p.add_argument("--m", type=int, default=8, help="tokens per block (paper: 8)")
-    p.add_argument("--layers", type=_layers, default=None, help="block indices, e.g. 0,1,2 (default: all)")
-    p.add_argument("--mode", choices=["layerwise", "single", "shared"], default="layerwise")
-    p.add_argument("--loss", choices=["log_l1", "l1"], default="log_l1")
-    p.add_argument("--loss-frame", choices=["perspective", "fisheye"], default="perspective")
-    p.add_argument("--supervised", action="store_true", help="ground-truth depth as target (needs a depth dataset)")
-    p.add_argument("--method", choices=["tokens", "finetune"], default="tokens", help="finetune: full fine-tuning baseline")
-    p.add_argument("--source-fov", type=float, default=60.0, help="horizontal FOV of the training images (degrees)")
-    p.add_argument("--camera-kind", choices=["paper", "fov"], default="paper")
-    p.add_argument("--fov-range", type=float, nargs=2, default=(120.0, 200.0), metavar=("LOW", "HIGH"))
-    p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none")
-    p.add_argument("--teacher-cache-gb", type=float, default=0.0,
-                   help="keep the teacher's predictions between epochs, up to this many GiB per process "
-                        "(1 MiB per 518x518 image; skips the teacher forward from the 2nd epoch on)")
-    p.add_argument("--workers", type=int, default=2, help="data loading processes")
-    p.add_argument("--checkpoint-every", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--strict", action="store_true", help="fail on an unreadable image instead of skipping it")
+    add_config_options(p, TrainConfig)
 
 
 def _eval_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="evaluate base vs token files on a depth dataset folder",
+    p = sub.add_parser("eval", help="evaluate base vs token files on a depth dataset folder", allow_abbrev=False,
                        description="Evaluate AbsRel, RMSE, d1-d3 of the base model and of each token file.")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
     p.add_argument("--data", required=True, help="dataset folder (images/, depth/, optional masks/, dataset.json)")
@@ -79,7 +108,7 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _predict_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("predict", help="predict depth for images (no camera intrinsics needed)",
+    p = sub.add_parser("predict", help="predict depth for images (no camera intrinsics needed)", allow_abbrev=False,
                        description="Write <name>.npy and a colorized <name>.png per image.")
     p.add_argument("inputs", nargs="+", help="image files or folders")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
@@ -89,21 +118,23 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None)
 
 
-def _add_memory_flag(p: argparse.ArgumentParser) -> None:
+def _add_common_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     p.add_argument("--release-memory", action="store_true",
                    help="let malloc return freed memory to the OS between steps (default: keep it for reuse, "
                         "no page zeroing per large tensor; see tokenadapt.runtime)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tokenadapt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="tokenadapt", description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"tokenadapt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
     _eval_parser(sub)
     _predict_parser(sub)
     for p in sub.choices.values():
-        _add_memory_flag(p)
+        _add_common_flags(p)
     return parser
 
 
@@ -130,23 +161,49 @@ def _train(args: argparse.Namespace) -> None:
         if device.startswith("cuda"):
             torch.cuda.set_device(device)
     try:
+        cfg = config_from_args(args, TrainConfig)  # every option checked before the model loads
+        if distributed and dist.get_rank() != 0:
+            _quiet_progress_bars()
         adapter = load_depth_model(args.model, device=device)
-        data = ImageFolder(args.data, args.size, crop="center", strict=args.strict)
-        cfg = TrainConfig(
-            steps=args.steps, batch_size=args.batch_size, lr=args.lr, size=args.size, m=args.m, layers=args.layers,
-            mode=args.mode, loss=args.loss, loss_frame=args.loss_frame, supervised=args.supervised, method=args.method,
-            source_fov=args.source_fov, camera_kind=args.camera_kind, fov_range=tuple(args.fov_range), amp=args.amp,
-            teacher_cache_gb=args.teacher_cache_gb,
-            num_workers=args.workers, checkpoint_every=args.checkpoint_every, seed=args.seed,
-        )
-        result = train_tokens(adapter, data, args.out, cfg, resume=args.resume)
-        if not distributed or dist.get_rank() == 0:
-            print(json.dumps({"steps": result.steps, "tokens": str(result.tokens_path or ""),
-                              "model": str(result.model_path or ""), "interrupted": result.interrupted,
-                              "skipped_images": len(data.skipped)}))
+        data = ImageFolder(args.data, cfg.size, crop="center", strict=args.strict)
+        rank = dist.get_rank() if distributed else 0
+        result = train_tokens(adapter, data, args.out, cfg, resume=args.resume, progress=rank == 0)
+        summary = {"steps": result.steps, "tokens": str(result.tokens_path or ""),
+                   "model": str(result.model_path or ""), "interrupted": result.interrupted,
+                   "skipped_images": len(data.skipped), "trained_sha256": _trained_digest(adapter, cfg)}
+        if rank == 0:  # one summary on the console; the other ranks leave theirs beside the run
+            print(json.dumps(summary))
+        else:
+            from tokenadapt.recipe.files import save_json
+
+            save_json(Path(args.out) / f"rank{rank}.json", summary)
     finally:
         if distributed:
             dist.destroy_process_group()
+
+
+def _quiet_progress_bars() -> None:
+    """No transformers loading bars on ranks > 0 (rank 0 shows the run's progress)."""
+    try:
+        from transformers.utils import logging as hf_logging
+    except ImportError:
+        return
+    hf_logging.disable_progress_bar()
+
+
+def _trained_digest(adapter: Any, cfg: Any) -> str:
+    """SHA-256 of the trained values on this rank: equal on every rank of a correct DDP run."""
+    import hashlib
+
+    from tokenadapt.tokens import get_calibration_tokens
+
+    tokens = get_calibration_tokens(adapter.model)
+    params = tokens.parameters_of(cfg.set_name) if cfg.method == "tokens" and tokens is not None else list(
+        adapter.model.parameters())
+    digest = hashlib.sha256()
+    for param in params:
+        digest.update(param.detach().float().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _eval(args: argparse.Namespace) -> None:
@@ -175,6 +232,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         handlers[args.command](args)
     except (ValueError, TypeError, FileNotFoundError, FileExistsError, NotImplementedError) as err:
+        if args.debug:
+            raise
         print(f"tokenadapt {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0
