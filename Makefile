@@ -10,11 +10,12 @@ TORCH := torch==2.14.1 torchvision==0.29.1
 
 .PHONY: demo quickstart test install clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml lab/pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH)
 	$(BIN)/pip install -q -e ".[all,dev]"
+	$(BIN)/pip install -q -e lab
 	touch $@
 
 install: $(BIN)/.installed

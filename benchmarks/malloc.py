@@ -4,7 +4,7 @@ The setting only changes how malloc grows and returns its heap, so it cannot be 
 forth inside one process (a heap grown under one setting serves the other's requests). Each round
 therefore starts two child processes, one per setting, in alternating order (A B, B A, ...), and each
 child times, after a warm-up: DA-V2-Small token training steps (518x518, batch 2, the trainer's
-`_Run.train_step`) and fisheye synthesis + undo of a batch of 16 at 518x518 beside a `cv2.remap`
+`TrainingRun.train_step`) and fisheye synthesis + undo of a batch of 16 at 518x518 beside a `cv2.remap`
 loop over the same maps (OpenCV is the in-process yardstick: it does not allocate large blocks).
 
     python benchmarks/malloc.py              # 3 rounds, ~3 min on 2 CPU cores

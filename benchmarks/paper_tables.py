@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from tokenadapt.synthetic import experiment as ex
+from tokenadapt_lab import experiment as ex
 from tokenadapt.synthetic.sandbox import load_sandbox_model
 
 # name -> (run_variant variant, TrainConfig overrides)

@@ -21,7 +21,8 @@ import math
 import torch
 
 from tokenadapt.fisheye import KannalaBrandt, Pinhole, UnifiedCamera
-from tokenadapt.synthetic import SyntheticDepthDataset, camera_rays, evaluate_disparity, load_sandbox_model
+from tokenadapt.synthetic import SyntheticDepthDataset, camera_rays, load_sandbox_model
+from tokenadapt_lab.sandbox_metrics import evaluate_disparity
 
 MAX_DEPTH = 80.0
 

@@ -1,6 +1,6 @@
 """One training step of the token recipe against one step of full fine-tuning (same loss), random weights.
 
-Both steps are `tokenadapt.recipe.train._Run.train_step` on the Depth Anything V2 Small architecture:
+Both steps are `tokenadapt.recipe.train.TrainingRun.train_step` on the Depth Anything V2 Small architecture:
 tokens = teacher forward with tokens off (no_grad) + student forward/backward with tokens on, Adam
 on the tokens; finetune = forward of a frozen deepcopy teacher + student forward/backward of all
 weights, Adam on all weights. Gradients are released (`zero_grad(set_to_none=True)`) before each
@@ -49,7 +49,7 @@ from torch.utils.flop_counter import FlopCounterMode
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from overhead import FLOP_MAPPING, build, machine, profile_forward  # noqa: E402
 
-from tokenadapt.recipe.train import TrainConfig, _Run  # noqa: E402
+from tokenadapt.recipe import TrainConfig, TrainingRun  # noqa: E402
 from tokenadapt.runtime import keep_freed_memory  # noqa: E402
 
 
@@ -61,25 +61,25 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
 SPEC: Any = "da2-s"  # the model every part builds (--model); DDP always uses da2-s
 
 
-def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None) -> _Run:
-    """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
+def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None) -> TrainingRun:
+    """A `TrainingRun` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
     finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up)."""
     adapter = build(spec or SPEC, image_size=size[0])
     method = "finetune" if variant.startswith("finetune") else "tokens"
     cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save",
                       teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0)
-    run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
+    run = TrainingRun(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
     run.variant = variant
     return run
 
 
-def step(run: _Run, x: torch.Tensor) -> float:
+def step(run: TrainingRun, x: torch.Tensor) -> float:
     if run.variant != "finetune-as-is":
         run.optimizer.zero_grad(set_to_none=True)  # fair: no gradients held through the forward
     return run.train_step(x)
 
 
-def persistent_bytes(run: _Run) -> int:
+def persistent_bytes(run: TrainingRun) -> int:
     """Bytes of the distinct tensors alive between steps: weights, buffers, teacher, optimizer state, grads."""
     seen: dict[int, int] = {}
     modules = [run.model] + ([run.teacher.model] if run.teacher is not None else [])
@@ -92,7 +92,7 @@ def persistent_bytes(run: _Run) -> int:
     return sum(seen.values())
 
 
-def saved_bytes(run: _Run, x: torch.Tensor) -> dict[str, int]:
+def saved_bytes(run: TrainingRun, x: torch.Tensor) -> dict[str, int]:
     """Bytes autograd saved for backward in one loss forward, by node type (parameters excluded)."""
     params = {p.untyped_storage().data_ptr() for p in run.model.parameters()}
     loss = run.loss(x)
@@ -120,7 +120,7 @@ def saved_bytes(run: _Run, x: torch.Tensor) -> dict[str, int]:
     return dict(by_op)
 
 
-def step_flops(run: _Run, x: torch.Tensor) -> tuple[int, int]:
+def step_flops(run: TrainingRun, x: torch.Tensor) -> tuple[int, int]:
     """(forward FLOPs of the step: teacher + student + warps, backward FLOPs)."""
     run.optimizer.zero_grad(set_to_none=True)
     with FlopCounterMode(display=False, custom_mapping=FLOP_MAPPING) as fwd:
@@ -221,7 +221,7 @@ def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: in
         dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     adapter = build("da2-s", image_size=size[0])
     cfg = TrainConfig(batch_size=batch, size=size, m=8)
-    run = _Run(adapter, [None] * (batch * world), cfg, Path(tempfile.mkdtemp()))
+    run = TrainingRun(adapter, [None] * (batch * world), cfg, Path(tempfile.mkdtemp()))
     x = images(batch, size, seed=rank)
     run.train_step(x)  # warm-up
     if world > 1:

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 import tokenadapt as ta
-from tokenadapt.synthetic import experiment as ex
+from tokenadapt_lab import experiment as ex
 from tokenadapt.synthetic.sandbox import default_weights_path, load_sandbox_model
 
 VARIANTS = ("base", "tokens", "rectify", "finetune")
@@ -30,7 +30,7 @@ VARIANTS = ("base", "tokens", "rectify", "finetune")
 def ensure_sandbox():
     """The sandbox model; trained (about 25 CPU minutes) only when no weights file exists."""
     if not default_weights_path().is_file():
-        from tokenadapt.synthetic.train import train_sandbox
+        from tokenadapt_lab.sandbox_train import train_sandbox
 
         print("no sandbox weights found: training them once (this is the slow part)")
         train_sandbox()

@@ -3,7 +3,7 @@
     python scripts/train_sandbox.py            # the shipped recipe (36 min on one shared CPU core)
     python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
 
-The recipe is ``tokenadapt.synthetic.train.TrainConfig``; with the defaults and ``--threads 1``
+The recipe is ``tokenadapt_lab.sandbox_train.SandboxTrainConfig``; with the defaults and ``--threads 1``
 this reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
 """
 
@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 
 from tokenadapt.synthetic.sandbox import default_weights_path
-from tokenadapt.synthetic.train import TrainConfig, train_sandbox
+from tokenadapt_lab.sandbox_train import SandboxTrainConfig, train_sandbox
 
 
 def main(argv: list[str] | None = None) -> int:
-    defaults = TrainConfig()
+    defaults = SandboxTrainConfig()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps (default %(default)s)")
     parser.add_argument("--train-images", type=int, default=defaults.train_images, help="renders in the fixed training set")

@@ -220,11 +220,13 @@ def test_torch_compile_matches_eager():
 def test_eva_rope_gives_tokens_the_identity_rotation():
     from timm.layers.pos_embed_sincos import apply_rot_embed_cat
 
-    from tokenadapt.backends.timm import _extend_rope
+    from tokenadapt.backends import resolve_blocks
 
+    model = timm.create_model("eva02_tiny_patch14_224", pretrained=False, img_size=28, depth=2, embed_dim=48, num_heads=2)
+    spec = resolve_blocks(model)  # the timm backend's spec: its extend_args adapts the rotary table
     rope = torch.randn(6, 8)  # (N_patch, 2·D) with D = 4
     q = torch.randn(2, 2, 6 + 3, 4)
-    _, kwargs = _extend_rope((), {"rope": rope}, 3, nn.Identity())
+    _, kwargs = spec.extend_args((), {"rope": rope}, 3, spec.blocks[0])
     rotated = apply_rot_embed_cat(q, kwargs["rope"])
     torch.testing.assert_close(rotated[:, :, :6], apply_rot_embed_cat(q[:, :, :6], rope))
     torch.testing.assert_close(rotated[:, :, 6:], q[:, :, 6:])

@@ -109,11 +109,21 @@ def registered_backends() -> list[str]:
 
 
 def resolve_blocks(model: nn.Module) -> BlockSpec:
-    """Find `model`'s blocks with the first backend that claims it.
+    """Find `model`'s blocks: the model's own ``calibration_token_blocks()`` if it defines one
+    (a `BlockSpec`; no registration needed), else the first backend that claims it.
 
     Raises:
         TypeError: no backend claims the model.
     """
+    own = getattr(model, "calibration_token_blocks", None)
+    if callable(own):
+        spec = own()
+        if not isinstance(spec, BlockSpec):
+            raise TypeError(
+                f"{type(model).__name__}.calibration_token_blocks() returned {type(spec).__name__}; "
+                "it must return a tokenadapt.BlockSpec(blocks, dim, family)"
+            )
+        return spec
     for backend in reversed(list(_BACKENDS.values())):
         if backend.matches(model):
             return backend.resolve(model)

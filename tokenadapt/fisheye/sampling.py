@@ -23,7 +23,7 @@ largest at which the whole source image lands inside the fisheye frame (empty bo
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Callable, Literal
 
 import torch
 
@@ -124,50 +124,19 @@ def sample_fisheye_cameras(
     check_choice(fit, "fit", ("fill", "fit"))
     width = source.width if width is None else width
     height = source.height if height is None else height
-    f64 = dict(dtype=torch.float64, device="cpu")
-
     if kind == "paper":
-        lo, hi = coeff_range
-        if not lo <= hi:
-            raise ValueError(f"coeff_range={coeff_range!r}; expected (low, high) with low <= high")
-        need = torch.full((candidates,), float(source.max_angle()), **f64)
-
-        def draw() -> torch.Tensor:
-            return lo + (hi - lo) * torch.rand(candidates, 4, generator=generator, **f64)
+        draw, limit = _paper_draw(source, generator, coeff_range, candidates)
     else:
-        lo, hi = fov_range
-        if not 0.0 < lo <= hi <= 360.0:
-            raise ValueError(f"fov_range={fov_range!r}; expected degrees with 0 < low <= high <= 360")
-
-        def draw() -> torch.Tensor:
-            half = torch.deg2rad(lo + (hi - lo) * torch.rand(candidates, 1, generator=generator, **f64)) / 2
-            u = 2 * torch.rand(candidates, 4, generator=generator, **f64) - 1
-            powers = torch.arange(1, 5, **f64) * 2
-            return torch.cat([jitter * u / half ** powers, half], 1)
-
-    kept: list[torch.Tensor] = []
-    total, drawn = 0, 0
-    for _ in range(max_rounds):
-        cand = draw()
-        drawn += candidates
-        limit = need if kind == "paper" else cand[:, 4]
-        # Strictly below the turning angle, with a margin so Newton never meets a zero slope.
-        ok = turning_angle(*cand[:, :4].T) > limit * (1 + 1e-3)
-        kept.append(cand[ok])
-        total += int(ok.sum())
-        if total >= n:
-            break
-    else:
-        raise ValueError(
-            f"only {total} of {drawn} drawn coefficient sets keep the polynomial increasing up to "
-            f"the required angle (kind={kind!r}, coeff_range={coeff_range!r}, source corner angle "
-            f"{math.degrees(float(source.max_angle())):.4g} deg); narrow coeff_range towards 0, use a "
-            f"narrower source, or kind='fov'")
-    k = torch.cat(kept)[:n]
+        draw, limit = _fov_draw(generator, fov_range, jitter, candidates)
+    k = _keep_monotonic(draw, limit, n, max_rounds, lambda total, drawn: (
+        f"only {total} of {drawn} drawn coefficient sets keep the polynomial increasing up to "
+        f"the required angle (kind={kind!r}, coeff_range={coeff_range!r}, source corner angle "
+        f"{math.degrees(float(source.max_angle())):.4g} deg); narrow coeff_range towards 0, use a "
+        f"narrower source, or kind='fov'"))
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     if kind == "paper":
         f = _focal(k, source, width, height, fit)
-        max_theta = need[:n]
+        max_theta: torch.Tensor | None = torch.full((n,), float(source.max_angle()), dtype=torch.float64)
     else:
         half = k[:, 4]
         max_theta = None
@@ -179,3 +148,54 @@ def sample_fisheye_cameras(
     return KannalaBrandt(f.to(**like), f.to(**like), cx * ones, cy * ones, *(k[:, i].to(**like) for i in range(4)),
                          width=width, height=height,
                          max_theta=None if max_theta is None else max_theta.clamp(max=math.pi).to(**like))
+
+
+Draw = Callable[[], torch.Tensor]
+_F64: dict[str, Any] = dict(dtype=torch.float64, device="cpu")
+
+
+def _paper_draw(source: Pinhole, generator: torch.Generator | None, coeff_range: tuple[float, float],
+                candidates: int) -> tuple[Draw, Callable[[torch.Tensor], torch.Tensor]]:
+    """``k1..k4`` uniform in `coeff_range` ``(candidates, 4)``; each must increase up to the source's corner angle."""
+    lo, hi = coeff_range
+    if not lo <= hi:
+        raise ValueError(f"coeff_range={coeff_range!r}; expected (low, high) with low <= high")
+    need = torch.full((candidates,), float(source.max_angle()), **_F64)
+
+    def draw() -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(candidates, 4, generator=generator, **_F64)
+
+    return draw, lambda cand: need
+
+
+def _fov_draw(generator: torch.Generator | None, fov_range: tuple[float, float], jitter: float,
+              candidates: int) -> tuple[Draw, Callable[[torch.Tensor], torch.Tensor]]:
+    """Near-equidistant ``k1..k4`` and the half FOV ``(candidates, 5)``; each must increase up to its half FOV."""
+    lo, hi = fov_range
+    if not 0.0 < lo <= hi <= 360.0:
+        raise ValueError(f"fov_range={fov_range!r}; expected degrees with 0 < low <= high <= 360")
+
+    def draw() -> torch.Tensor:
+        half = torch.deg2rad(lo + (hi - lo) * torch.rand(candidates, 1, generator=generator, **_F64)) / 2
+        u = 2 * torch.rand(candidates, 4, generator=generator, **_F64) - 1
+        powers = torch.arange(1, 5, **_F64) * 2
+        return torch.cat([jitter * u / half ** powers, half], 1)
+
+    return draw, lambda cand: cand[:, 4]
+
+
+def _keep_monotonic(draw: Draw, limit: Callable[[torch.Tensor], torch.Tensor], n: int, max_rounds: int,
+                    failure: Callable[[int, int], str]) -> torch.Tensor:
+    """The rejection loop both samplers share: the first `n` drawn rows whose polynomial increases up to `limit`."""
+    kept: list[torch.Tensor] = []
+    total, drawn = 0, 0
+    for _ in range(max_rounds):
+        cand = draw()
+        drawn += cand.shape[0]
+        # Strictly below the turning angle, with a margin so Newton never meets a zero slope.
+        ok = turning_angle(*cand[:, :4].T) > limit(cand) * (1 + 1e-3)
+        kept.append(cand[ok])
+        total += int(ok.sum())
+        if total >= n:
+            return torch.cat(kept)[:n]
+    raise ValueError(failure(total, drawn))

@@ -3,7 +3,9 @@
 No machine of this project can download a depth model or a fisheye dataset, so claims that
 calibration tokens help are measured here: procedural rooms and streets, ray-cast through any
 camera of ``tokenadapt.fisheye`` (true fisheye renders, never warps of perspective images), and a
-small DPT trained on pinhole renders only.
+small DPT trained on pinhole renders only. Importing it registers nothing: the sandbox model
+tells the core where its blocks are (``calibration_token_blocks``). The experiment harness and
+the sandbox trainer are the lab's (``tokenadapt_lab``), not the library's.
 
 >>> from tokenadapt.fisheye import KannalaBrandt
 >>> out = render_camera(sample_scene("street", seed=0), KannalaBrandt.equidistant(190.0, 32, 32))
@@ -12,7 +14,6 @@ small DPT trained on pinhole renders only.
 """
 
 from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
-from tokenadapt.synthetic.metrics import align_scale_shift, depth_metrics, evaluate_disparity
 from tokenadapt.synthetic.raycast import RenderOutput, camera_rays, render, render_camera
 from tokenadapt.synthetic.sandbox import (
     SandboxConfig,
@@ -31,12 +32,9 @@ __all__ = [
     "Scene",
     "SyntheticDepthDataset",
     "TEXTURES",
-    "align_scale_shift",
     "camera_pose",
     "camera_rays",
     "default_weights_path",
-    "depth_metrics",
-    "evaluate_disparity",
     "load_sandbox_model",
     "random_pinhole",
     "render",

@@ -23,7 +23,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from tokenadapt.backends import Backend, BlockSpec, register_backend
+from tokenadapt._atomic import atomic_write
+from tokenadapt._version import __version__
+from tokenadapt.backends.registry import BlockSpec
 
 __all__ = ["SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_model", "save_sandbox_model"]
 
@@ -138,6 +140,10 @@ class SandboxDepthModel(nn.Module):
         self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
 
+    def calibration_token_blocks(self) -> BlockSpec:
+        """Where calibration tokens go (the core asks models that define this before any backend)."""
+        return BlockSpec(tuple(self.blocks), self.embed_dim, "sandbox")
+
     def _pos_embed(self, gh: int, gw: int) -> torch.Tensor:
         """Position embeddings ``(1, gh * gw, C)``, bicubically resized from the training grid."""
         grid = self.config.img_size // self.patch_size
@@ -178,18 +184,6 @@ class SandboxDepthModel(nn.Module):
         return F.softplus(y[:, 0])
 
 
-def _is_sandbox(model: nn.Module) -> bool:
-    return isinstance(model, SandboxDepthModel)
-
-
-def _sandbox_blocks(model: nn.Module) -> BlockSpec:
-    return BlockSpec(tuple(model.blocks), model.embed_dim, "sandbox")
-
-
-# A backend of its own, as a user's architecture would have: tokens attach without blocks=.
-SANDBOX_BACKEND = register_backend(Backend("tokenadapt-sandbox", _is_sandbox, _sandbox_blocks))
-
-
 def default_weights_path() -> Path:
     """Where the package keeps the sandbox weights: ``tokenadapt/synthetic/weights/sandbox.safetensors``."""
     return Path(__file__).resolve().parent / "weights" / "sandbox.safetensors"
@@ -206,26 +200,19 @@ def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[s
         path: destination; written to a temporary file beside it, then moved into place.
         extra: JSON-serialisable facts to record beside the config (training recipe, metrics).
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
-    import tokenadapt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = {
         "config": json.dumps(model.config.to_dict()),
         "format": "tokenadapt.sandbox",
-        "tokenadapt_version": tokenadapt.__version__,
+        "tokenadapt_version": __version__,
         "extra": json.dumps(extra or {}),
     }
-    tmp = path.with_suffix(path.suffix + ".tmp")
     state = {
         k: (v.half() if v.is_floating_point() else v).detach().contiguous().cpu() for k, v in model.state_dict().items()
     }
-    save_file(state, str(tmp), metadata=meta)
-    tmp.chmod(0o644)  # package data: readable by everyone, like the rest of the checkout
-    tmp.replace(path)
-    return path
+    blob = save(state, metadata=meta)
+    return atomic_write(path, lambda f: f.write(blob), mkdir=True)
 
 
 def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDepthModel:
@@ -245,7 +232,7 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
     if not path.is_file():
         raise FileNotFoundError(
             f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
-            "(36 minutes on one shared CPU core) or pass the path of a trained file"
+            "or pass the path of a trained file"
         )
     with safe_open(str(path), framework="pt") as fh:
         meta = fh.metadata() or {}

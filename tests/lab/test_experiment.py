@@ -3,7 +3,7 @@
 import torch
 
 from tokenadapt.synthetic import SandboxConfig, SandboxDepthModel
-from tokenadapt.synthetic import experiment as ex
+from tokenadapt_lab import experiment as ex
 
 
 def test_variants_train_and_score_without_touching_the_base_model():

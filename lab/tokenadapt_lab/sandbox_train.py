@@ -18,21 +18,21 @@ from typing import Any, Callable
 import torch
 import torch.nn.functional as F
 
-from tokenadapt.synthetic.metrics import align_scale_shift, evaluate_disparity
+from tokenadapt_lab.sandbox_metrics import align_scale_shift, evaluate_disparity
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 
-__all__ = ["TrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
+__all__ = ["SandboxTrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class SandboxTrainConfig:
     """The training recipe; ``to_dict`` is recorded in the weights file's metadata."""
 
     seed: int = 0
     image_size: int = 64  # 64 px keeps a step at 0.4-0.8 s on one shared CPU core
     train_images: int = 10000  # rendered once, half rooms, half streets
     val_images: int = 128  # held-out pinhole renders scored during training
-    fov_deg: tuple[float, float] = (50.0, 80.0)  # pinhole horizontal FOV range
+    pinhole_fov_range: tuple[float, float] = (50.0, 80.0)  # pinhole horizontal FOV range
     steps: int = 4000
     batch_size: int = 16
     lr: float = 4e-4
@@ -84,15 +84,15 @@ def gradient_matching_loss(aligned: torch.Tensor, gt_disp: torch.Tensor, mask: t
     return total / scales
 
 
-def _render_set(cfg: TrainConfig, n: int, seed: int, progress: bool) -> dict[str, torch.Tensor]:
+def _render_set(cfg: SandboxTrainConfig, n: int, seed: int, progress: bool) -> dict[str, torch.Tensor]:
     from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
 
-    camera = random_pinhole(cfg.image_size, cfg.image_size, cfg.fov_deg)
+    camera = random_pinhole(cfg.image_size, cfg.image_size, cfg.pinhole_fov_range)
     return SyntheticDepthDataset("mixed", camera, n, seed=seed).stack(progress=progress)
 
 
 def train_sandbox(
-    cfg: TrainConfig = TrainConfig(),
+    cfg: SandboxTrainConfig | None = None,
     log: Callable[[str], None] = print,
     progress: bool = True,
     out: str | Path | None = None,
@@ -111,6 +111,7 @@ def train_sandbox(
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
         loss, held-out AbsRel / delta1, wall time, recipe) also stored in the file's metadata.
     """
+    cfg = cfg if cfg is not None else SandboxTrainConfig()
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     train = _render_set(cfg, cfg.train_images, seed=1000 + cfg.seed, progress=progress)

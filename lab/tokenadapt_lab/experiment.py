@@ -31,7 +31,8 @@ from tokenadapt.models import GenericAdapter
 from tokenadapt.recipe.align import align
 from tokenadapt.recipe.baselines import rectify
 from tokenadapt.recipe.metrics import batch_metrics, mean_metrics, valid_mask
-from tokenadapt.recipe.train import TrainConfig, train_tokens
+from tokenadapt.config import DEFAULT_M
+from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, train_tokens
 from tokenadapt.synthetic.dataset import SyntheticDepthDataset
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model
 from tokenadapt.tokens import get_calibration_tokens
@@ -44,14 +45,14 @@ class ExperimentConfig:
     """One run of the experiment (sizes chosen for a 2-core CPU)."""
 
     size: int = 64  # render and model size (square), a multiple of the sandbox's patch
-    source_fov: float = 65.0  # horizontal FOV of the perspective training renders
+    source_fov: float = DEFAULT_SOURCE_FOV  # horizontal FOV of the perspective training renders
     train_images: int = 512  # perspective renders, rooms and streets alternating
     test_images: int = 32  # per family and test camera
     steps: int = 300
     batch_size: int = 16
     lr: float = 1e-3  # tokens; the paper's 1e-4 is for 100k-image runs on large models
     finetune_lr: float = 1e-4
-    m: int = 8
+    m: int = DEFAULT_M
     depth_cap: float = 80.0
     seed: int = 0
 

@@ -2,7 +2,7 @@
 
 import torch
 
-from tokenadapt.synthetic.metrics import align_scale_shift, depth_metrics, evaluate_disparity
+from tokenadapt_lab.sandbox_metrics import align_scale_shift, depth_metrics, evaluate_disparity
 
 
 def test_alignment_recovers_scale_and_shift_per_image():
