@@ -11,7 +11,7 @@ from typing import Callable
 import pytest
 import torch
 import torch.nn.functional as F
-from tiny_models import TimmDepth, depth_anything, dpt_dinov2, dpt_hybrid, dpt_large, lively
+from tokenadapt_lab.tiny import TimmDepth, depth_anything, dpt_dinov2, dpt_hybrid, dpt_large, lively
 from torch import nn
 
 import tokenadapt as ta

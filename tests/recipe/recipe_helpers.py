@@ -1,4 +1,4 @@
-"""Shared builders for the recipe tests: a tiny Depth Anything model, an oracle, dataset folders."""
+"""Shared builders for the recipe tests: an oracle model and dataset folders (tiny models: tokenadapt_lab.tiny)."""
 
 from __future__ import annotations
 
@@ -8,23 +8,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image
-from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
-from tokenadapt.models import DepthAdapter, GenericAdapter, adapter_for
-
-
-def tiny_depth_anything() -> DepthAdapter:
-    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64,
-                            image_size=28, out_indices=[1, 2], reshape_hidden_states=False)
-    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, reassemble_factors=[2, 1],
-                                 neck_hidden_sizes=[16, 32], fusion_hidden_size=16, head_hidden_size=8)
-    torch.manual_seed(0)
-    model = DepthAnythingForDepthEstimation(config).eval()
-    with torch.no_grad():  # HF's init predicts ~0 everywhere; make the output vary
-        for name, param in model.named_parameters():
-            if "norm" not in name:
-                param.normal_(0, 0.3 if param.ndim > 1 else 0.1)
-    return adapter_for(model)
+from tokenadapt.models import DepthAdapter, GenericAdapter
+from tokenadapt_lab.tiny import depth_anything_adapter as tiny_depth_anything  # noqa: F401  (re-exported for the tests)
 
 
 A, B = 0.8, 0.2  # an "oracle" depth model reads disparity off the red channel: A * red + B

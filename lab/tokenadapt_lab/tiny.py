@@ -1,4 +1,10 @@
-"""Tiny random depth models (hidden 32, 2-4 blocks) of every supported family, built from configs."""
+"""Tiny random depth models (hidden 32, 2-4 blocks) of every supported family, built from configs.
+
+The one place tests and benchmarks get them: `depth_anything`, `dpt_large`, `dpt_hybrid`,
+`dpt_dinov2`, `TimmDepth` (a user's own timm-based model), `lively` (weights that give visibly
+varying outputs), and `depth_anything_adapter`, the 2-block, 28-pixel Depth Anything adapter the
+recipe tests train. Needs the ``timm`` and ``hf`` extras.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +19,11 @@ from transformers import (
     DPTConfig,
     DPTForDepthEstimation,
 )
+
+from tokenadapt.models import DepthAdapter, adapter_for
+
+__all__ = ["HIDDEN", "TimmDepth", "depth_anything", "depth_anything_adapter", "dpt_dinov2", "dpt_hybrid", "dpt_large",
+           "lively"]
 
 HIDDEN = 32
 
@@ -83,3 +94,18 @@ def lively(model: nn.Module, seed: int = 0) -> nn.Module:
                 continue
             param.copy_(torch.randn(param.shape, generator=generator) * (0.3 if param.ndim > 1 else 0.1))
     return model.eval()
+
+
+def depth_anything_adapter() -> DepthAdapter:
+    """The recipe tests' model: Depth Anything, 2 DINOv2 blocks of width 32, 28x28 input, seeded weights."""
+    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64,
+                            image_size=28, out_indices=[1, 2], reshape_hidden_states=False)
+    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, reassemble_factors=[2, 1],
+                                 neck_hidden_sizes=[16, 32], fusion_hidden_size=16, head_hidden_size=8)
+    torch.manual_seed(0)
+    model = DepthAnythingForDepthEstimation(config).eval()
+    with torch.no_grad():  # HF's init predicts ~0 everywhere; make the output vary
+        for name, param in model.named_parameters():
+            if "norm" not in name:
+                param.normal_(0, 0.3 if param.ndim > 1 else 0.1)
+    return adapter_for(model)
