@@ -128,7 +128,7 @@ def main():
     forward, backward = torch_grids()
 
     def torch_step():
-        fish, valid = forward.apply(images, "bilinear")
+        _fish, valid = forward.apply(images, "bilinear")
         return backward.apply(depth, "masked_bilinear", valid=valid)
 
     # cv2.remap does the same per image: the image forward; depth and its mask back (masked bilinear).

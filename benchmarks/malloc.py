@@ -36,6 +36,7 @@ def child(setting: str, steps: int) -> dict[str, float]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import train_cost
     from geometry import timed  # warm-up, then the median of n runs
+
     from tokenadapt.fisheye import Pinhole, WarpGrid, sample_fisheye_cameras
 
     cv2.setNumThreads(torch.get_num_threads())
@@ -49,7 +50,7 @@ def child(setting: str, steps: int) -> dict[str, float]:
     ds = [d[0].numpy() for d in depth]
 
     def warp():
-        fish, valid = forward.apply(images)
+        _fish, valid = forward.apply(images)
         backward.apply(depth, "masked_bilinear", valid=valid)
 
     def remap():

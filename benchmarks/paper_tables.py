@@ -25,8 +25,8 @@ from pathlib import Path
 
 import torch
 
-from tokenadapt_lab import experiment as ex
 from tokenadapt.synthetic.sandbox import load_sandbox_model
+from tokenadapt_lab import experiment as ex
 
 # name -> (run_variant variant, TrainConfig overrides)
 VARIANTS = {

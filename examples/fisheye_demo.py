@@ -21,8 +21,8 @@ from pathlib import Path
 import torch
 
 import tokenadapt as ta
-from tokenadapt_lab import experiment as ex
 from tokenadapt.synthetic.sandbox import default_weights_path, load_sandbox_model
+from tokenadapt_lab import experiment as ex
 
 VARIANTS = ("base", "tokens", "rectify", "finetune")
 
@@ -80,7 +80,7 @@ def figure(model, tests, out: Path, tokens_model) -> Path:
             if col == 0:
                 ax.imshow(img.numpy())
             else:
-                ax.imshow(img.numpy(), cmap="magma", **({"vmin": 0.0, "vmax": vmax} if not kw else kw))
+                ax.imshow(img.numpy(), cmap="magma", **(kw if kw else {"vmin": 0.0, "vmax": vmax}))
             ax.set_axis_off()
             ax.set_title(f"{name}\n{title}" if col == 0 else title, fontsize=7)
     fig.tight_layout()

@@ -50,7 +50,7 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.gnu_get_libc_version  # only glibc has it; musl's mallopt is a no-op
+        _ = libc.gnu_get_libc_version  # only glibc has it (AttributeError elsewhere); musl's mallopt is a no-op
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False

@@ -53,6 +53,9 @@ class CalibrationTokens(nn.Module):
     True
     """
 
+    _spec: BlockSpec
+    _root: nn.Module
+
     def __init__(self, spec: BlockSpec, model: nn.Module, *, freeze_base: bool = True) -> None:
         super().__init__()
         # Plain attributes (object.__setattr__): the blocks and the model must not be
@@ -104,7 +107,8 @@ class CalibrationTokens(nn.Module):
     def __getitem__(self, name: str) -> nn.Parameter:
         """The token tensor of set `name`, shape ``(L, M, F)`` (L = 1 for single/shared)."""
         self._check_known(name)
-        return getattr(self, _PARAM_PREFIX + name)
+        param: nn.Parameter = getattr(self, _PARAM_PREFIX + name)
+        return param
 
     def parameters_of(self, name: str) -> list[nn.Parameter]:
         """The parameters of one set (what an optimizer for that camera needs)."""
@@ -272,11 +276,11 @@ class CalibrationTokens(nn.Module):
         return f"blocks={self.num_blocks}, dim={self.dim}, active={self._active!r}, sets=[{sets}]"
 
     # ---- state_dict: the model's checkpoint stays exactly the base model's.
-    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
+    def _save_to_state_dict(self, destination: dict[str, Any], prefix: str, keep_vars: bool) -> None:
         if prefix == "":  # tokens.state_dict() called directly: include the tokens
             super()._save_to_state_dict(destination, prefix, keep_vars)
 
-    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         if prefix == "":
             super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
@@ -284,7 +288,7 @@ class CalibrationTokens(nn.Module):
     def forward(self, *args: Any, **kwargs: Any) -> None:
         raise RuntimeError("CalibrationTokens is not called directly; call the model it is attached to")
 
-    def run_block(self, block: nn.Module, index: int, x: torch.Tensor, args: tuple, kwargs: dict[str, Any]) -> Any:
+    def run_block(self, block: nn.Module, index: int, x: torch.Tensor, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         """The patched forward of block `index`: append, run, strip.
 
         Args:
@@ -301,7 +305,7 @@ class CalibrationTokens(nn.Module):
         return self._run_mixed(forward, active, x, args, kwargs)
 
     def _run_mixed(
-        self, forward: TokenForward, active: tuple[str | None, ...], x: torch.Tensor, args: tuple, kwargs: dict
+        self, forward: TokenForward, active: tuple[str | None, ...], x: torch.Tensor, args: tuple[Any, ...], kwargs: dict[str, Any]
     ) -> Any:
         if x.shape[0] != len(active):
             raise ValueError(
@@ -330,7 +334,7 @@ class CalibrationTokens(nn.Module):
         inverse[torch.tensor(order, device=x.device)] = torch.arange(len(order), device=x.device)
         return torch.cat(outputs, dim=0).index_select(0, inverse)  # (B, N, F) in batch order
 
-    def _run_set(self, forward: TokenForward, name: str | None, x: torch.Tensor, args: tuple, kwargs: dict) -> Any:
+    def _run_set(self, forward: TokenForward, name: str | None, x: torch.Tensor, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         index = forward.index
         cfg = self._configs.get(name) if name is not None else None
         if cfg is None or index not in cfg.layers:

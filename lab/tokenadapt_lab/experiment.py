@@ -18,21 +18,22 @@ from __future__ import annotations
 import copy
 import math
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from tokenadapt.config import DEFAULT_M
 from tokenadapt.fisheye import KannalaBrandt, Pinhole, UnifiedCamera, sample_fisheye_cameras
 from tokenadapt.models import GenericAdapter
+from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, train_tokens
 from tokenadapt.recipe.align import align
 from tokenadapt.recipe.baselines import rectify
 from tokenadapt.recipe.metrics import batch_metrics, mean_metrics, valid_mask
-from tokenadapt.config import DEFAULT_M
-from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, train_tokens
 from tokenadapt.synthetic.dataset import SyntheticDepthDataset
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model
 from tokenadapt.tokens import get_calibration_tokens

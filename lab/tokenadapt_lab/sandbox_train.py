@@ -11,15 +11,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from tokenadapt_lab.sandbox_metrics import align_scale_shift, evaluate_disparity
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
+from tokenadapt_lab.sandbox_metrics import align_scale_shift, evaluate_disparity
 
 __all__ = ["SandboxTrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
 

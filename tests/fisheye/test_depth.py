@@ -5,8 +5,15 @@ import math
 import pytest
 import torch
 
-from tokenadapt.fisheye import (KannalaBrandt, Pinhole, depth_to_disparity, disparity_to_depth, pixel_rays,
-                                raydist_to_zdepth, zdepth_to_raydist)
+from tokenadapt.fisheye import (
+    KannalaBrandt,
+    Pinhole,
+    depth_to_disparity,
+    disparity_to_depth,
+    pixel_rays,
+    raydist_to_zdepth,
+    zdepth_to_raydist,
+)
 
 
 def test_plane_depths():

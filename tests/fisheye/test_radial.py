@@ -7,9 +7,10 @@ from tokenadapt.fisheye import (
     KannalaBrandt,
     Pinhole,
     UnifiedCamera,
+    pixel_grid,
+    pixel_rays,
     sample_fisheye_cameras,
 )
-from tokenadapt.fisheye import pixel_grid, pixel_rays
 from tokenadapt.fisheye.radial import radial_grid, radial_rays
 
 _SRC = Pinhole(120.0, 120.0, 79.5, 59.5, 160, 120)

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from tokenadapt.fisheye import (KannalaBrandt, Pinhole, WarpGrid, fisheye_to_perspective, perspective_to_fisheye,
-                                sample_fisheye_cameras, warp_grid)
+from tokenadapt.fisheye import (
+    KannalaBrandt,
+    Pinhole,
+    WarpGrid,
+    fisheye_to_perspective,
+    perspective_to_fisheye,
+    sample_fisheye_cameras,
+    warp_grid,
+)
 
 
 def _smooth_image(c, h, w):
@@ -59,7 +66,7 @@ def test_gradients_flow_to_maps():
     mask = torch.rand(2, 10, 12) > 0.2
     for mode in ("nearest", "bilinear", "masked_bilinear"):
         assert torch.autograd.gradcheck(
-            lambda m: fisheye_to_perspective(m, fish, pin, mode=mode, valid=mask)[0], (maps,))
+            lambda m, mode=mode: fisheye_to_perspective(m, fish, pin, mode=mode, valid=mask)[0], (maps,))
 
 
 def test_masked_bilinear_never_blends_invalid_values():

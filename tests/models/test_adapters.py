@@ -5,17 +5,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import pytest
 import torch
 import torch.nn.functional as F
-from tokenadapt_lab.tiny import TimmDepth, depth_anything, dpt_dinov2, dpt_hybrid, dpt_large, lively
 from torch import nn
 
 import tokenadapt as ta
-from tokenadapt.models import base
 from tokenadapt.models import (
     DepthAdapter,
     DepthAnythingAdapter,
@@ -23,10 +21,12 @@ from tokenadapt.models import (
     GenericAdapter,
     adapter_for,
     as_adapter,
+    base,
     load_depth_model,
     register_adapter,
     registered_adapters,
 )
+from tokenadapt_lab.tiny import TimmDepth, depth_anything, dpt_dinov2, dpt_hybrid, dpt_large, lively
 
 
 @dataclass

@@ -7,9 +7,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))  # the test helpers beside this file
 
-from recipe_helpers import tiny_depth_anything  # noqa: E402
+from recipe_helpers import tiny_depth_anything
 
-from tokenadapt.models import DepthAdapter  # noqa: E402
+from tokenadapt.models import DepthAdapter
 
 
 @pytest.fixture

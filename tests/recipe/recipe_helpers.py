@@ -12,7 +12,6 @@ from PIL import Image
 from tokenadapt.models import DepthAdapter, GenericAdapter
 from tokenadapt_lab.tiny import depth_anything_adapter as tiny_depth_anything  # noqa: F401  (re-exported for the tests)
 
-
 A, B = 0.8, 0.2  # an "oracle" depth model reads disparity off the red channel: A * red + B
 
 

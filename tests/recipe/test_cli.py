@@ -116,7 +116,7 @@ def test_the_readme_torchrun_line_runs_on_two_processes(tmp_path):
     assert summaries[0]["steps"] == 2
     meta = ta.read_metadata(tmp_path / "run" / "tokens.safetensors")
     assert meta["world_size"] == 2 and meta["steps"] == 2
-    header, tensors = ta.read_token_file(tmp_path / "run" / "tokens.safetensors")
+    header, _tensors = ta.read_token_file(tmp_path / "run" / "tokens.safetensors")
     assert header["sets"]["default"].m == 8
     assert len(re.findall(r"train: +0%", out.stderr)) == 1  # one progress bar (rank 0), not one per rank
     assert len(re.findall(r"Loading weights: +0%", out.stderr)) <= 1

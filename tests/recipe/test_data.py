@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from recipe_helpers import write_dataset
 from PIL import Image
+from recipe_helpers import write_dataset
 from torch.utils.data import DataLoader, TensorDataset
 
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset, ImageFolder, as_image_dataset, resize_crop
@@ -22,7 +22,7 @@ def test_depth_dataset_reads_every_depth_format(tmp_path, depth_format: str) -> 
     assert len(dataset) == 2 and dataset.stems == ["000", "001"]
     item = dataset[1]
     assert item["image"].shape == (3, 28, 42) and item["image"].dtype == torch.float32
-    assert 0 <= item["image"].min() and item["image"].max() <= 1
+    assert item["image"].min() >= 0 and item["image"].max() <= 1
     tolerance = 5e-4 if depth_format == "png" else 0  # millimetre quantization
     np.testing.assert_allclose(item["depth"].numpy(), depths[1], atol=tolerance)
     assert item["mask"].all() and item["stem"] == "001"

@@ -2,12 +2,11 @@
 
 import pytest
 import torch
+from recipe_helpers import tiny_depth_anything
 from torch import nn
 
-from recipe_helpers import tiny_depth_anything
-from tokenadapt.recipe.lean import LeanConvForward, lean_frozen_convs, restore_convs
 from tokenadapt.recipe import TrainConfig, TrainingRun, train_tokens
-
+from tokenadapt.recipe.lean import LeanConvForward, lean_frozen_convs, restore_convs
 
 CONVS = {
     "plain": lambda: nn.Conv2d(3, 4, 3, padding=1),

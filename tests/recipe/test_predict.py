@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from recipe_helpers import oracle_adapter
 from PIL import Image
+from recipe_helpers import oracle_adapter
 
 import tokenadapt as ta
 from tokenadapt.recipe import colorize, infer, predict

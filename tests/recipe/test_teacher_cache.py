@@ -2,10 +2,10 @@
 
 import pytest
 import torch
-
 from recipe_helpers import tiny_depth_anything
-from tokenadapt.recipe.teacher_cache import TeacherCache
+
 from tokenadapt.recipe import TrainConfig, TrainingRun
+from tokenadapt.recipe.teacher_cache import TeacherCache
 
 
 class Counting:

@@ -7,16 +7,16 @@ import os
 import socket
 
 import pytest
+import timm
 import torch
 import torch.multiprocessing as mp
-import timm
 from torch import nn
 from torch.utils.data import TensorDataset
 
 import tokenadapt as ta
-from tokenadapt.recipe.loss import masked_loss
 from tokenadapt.models import GenericAdapter
 from tokenadapt.recipe import TrainConfig, TrainingError, train_tokens
+from tokenadapt.recipe.loss import masked_loss
 
 
 class _TinyDepth(nn.Module):

@@ -7,7 +7,7 @@ and how to fix it; none uses ``assert``.
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

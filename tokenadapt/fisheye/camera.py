@@ -62,7 +62,7 @@ class Camera(abc.ABC):
         """The parameters by name, each of shape ``batch_shape``."""
         return dict(self._params)
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Camera":
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
         """A new camera with every parameter moved to ``device`` and cast to ``dtype``."""
         moved = {n: p.to(device=device, dtype=dtype) for n, p in self._params.items()}
         return type(self)(**moved, width=self.width, height=self.height)

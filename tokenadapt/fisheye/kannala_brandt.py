@@ -130,7 +130,7 @@ class KannalaBrandt(Camera):
 
     @classmethod
     def equidistant(cls, fov_deg: float, width: int, height: int, *,
-                    max_theta: Scalar | None = None) -> "KannalaBrandt":
+                    max_theta: Scalar | None = None) -> KannalaBrandt:
         """Equidistant fisheye (all ``k = 0``), square pixels, centred, ``fov_deg`` spanning the image width."""
         if not 0.0 < fov_deg <= 360.0:
             raise ValueError(f"fov_deg={fov_deg!r}; expected a field of view in (0, 360] degrees")
@@ -140,7 +140,7 @@ class KannalaBrandt(Camera):
 
     @classmethod
     def from_paper(cls, a1: Scalar, a2: Scalar, a3: Scalar, a4: Scalar, f: Scalar, cx: Scalar, cy: Scalar,
-                   width: int, height: int, max_theta: Scalar | None = None) -> "KannalaBrandt":
+                   width: int, height: int, max_theta: Scalar | None = None) -> KannalaBrandt:
         r"""From the paper's :math:`r(\theta) = a_1\theta + a_2\theta^3 + a_3\theta^5 + a_4\theta^7` (times ``f`` pixels).
 
         ``a1`` must be positive (it scales the focal length); ``k = (a2, a3, a4, 0) / a1``.

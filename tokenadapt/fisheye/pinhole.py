@@ -32,7 +32,7 @@ class Pinhole(Camera):
         self._init_params(dict(fx=fx, fy=fy, cx=cx, cy=cy), width, height)
 
     @classmethod
-    def from_fov(cls, fov_deg: float, width: int, height: int) -> "Pinhole":
+    def from_fov(cls, fov_deg: float, width: int, height: int) -> Pinhole:
         """Square pixels, centred principal point, ``fov_deg`` the horizontal field of view (edge to edge)."""
         if not 0.0 < fov_deg < 180.0:
             raise ValueError(f"fov_deg={fov_deg!r}; a pinhole needs a field of view in (0, 180) degrees")

@@ -23,7 +23,8 @@ largest at which the whole source image lands inside the fisheye frame (empty bo
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import torch
 

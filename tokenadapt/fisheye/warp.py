@@ -40,7 +40,7 @@ Mode = Literal["nearest", "bilinear", "masked_bilinear"]
 _MODES = ("nearest", "bilinear", "masked_bilinear")
 _CACHE_SIZE = 8
 _OUTSIDE = -4.0  # a grid coordinate whose bilinear and nearest taps all miss the image
-_cache: OrderedDict[tuple[int, int], tuple[weakref.ref, weakref.ref, "WarpGrid"]] = OrderedDict()
+_cache: OrderedDict[tuple[int, int], tuple[weakref.ref, weakref.ref, WarpGrid]] = OrderedDict()
 
 
 class WarpGrid:

@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import Any, Callable, Literal, TypeVar
+from collections.abc import Callable
+from typing import Any, Literal, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -160,7 +161,7 @@ class DepthAdapter(ABC):
         (476, 644)
         """
         p = self.patch_size
-        return tuple(max(p, int(math.floor(s / p + 0.5)) * p) for s in (height, width))  # type: ignore[return-value]
+        return tuple(max(p, math.floor(s / p + 0.5) * p) for s in (height, width))  # type: ignore[return-value]
 
     def normalize(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` in ``[0, 1]`` -> normalized model input, on the model's device and dtype."""

@@ -6,7 +6,7 @@ For a timm Vision Transformer encoder the blocks and patch size are found on the
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn

@@ -11,9 +11,6 @@ also defined for rectangular images such as 462x616.
 
 from __future__ import annotations
 
-import json
-import os
-from pathlib import Path
 from typing import Any
 
 import torch

@@ -5,11 +5,11 @@ Each entry point is a function with keyword arguments that a thin CLI can call:
 """
 
 from tokenadapt.recipe.align import align, default_alignment
+from tokenadapt.recipe.config import DEFAULT_SOURCE_FOV, TrainConfig
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset, ImageFolder, as_image_dataset, resize_crop
 from tokenadapt.recipe.evaluate import EvalReport, evaluate, evaluate_adapter
 from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, depth_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.predict import colorize, infer, predict
-from tokenadapt.recipe.config import DEFAULT_SOURCE_FOV, TrainConfig
 from tokenadapt.recipe.run import TrainingError, TrainingRun
 from tokenadapt.recipe.train import TrainResult, train_tokens
 

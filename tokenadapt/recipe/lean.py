@@ -41,7 +41,7 @@ class _FrozenConv(torch.autograd.Function):
         # Under autocast the forward ran in bf16 / fp16 and grad arrives so; autograd casts the result
         # back to the input's dtype.
         weight = weight.to(grad.dtype)
-        shape, stride, padding, dilation, transposed, output_padding, groups = ctx.conf
+        shape, stride, padding, dilation, transposed, _output_padding, groups = ctx.conf
         if transposed:
             return F.conv2d(grad, weight, None, stride, padding, dilation, groups), *([None] * 8)
         k = weight.shape[-2:]

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -18,9 +19,9 @@ from torch import nn
 
 from tokenadapt.models.base import DepthAdapter, OutputKind
 from tokenadapt.models.lookup import as_adapter
+from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image
 from tokenadapt.recipe.files import save_npy, save_png
 from tokenadapt.recipe.token_files import check_token_files, with_token_file
-from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image
 
 __all__ = ["colorize", "infer", "predict"]
 

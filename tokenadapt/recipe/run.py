@@ -33,11 +33,11 @@ from torch.utils.data import DataLoader, Dataset
 from tokenadapt.attach import add_calibration_tokens
 from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
 from tokenadapt.models.base import DepthAdapter
+from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.files import atomic_write
 from tokenadapt.recipe.lean import lean_frozen_convs, restore_convs
-from tokenadapt.recipe.teacher_cache import TeacherCache
-from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.loss import masked_loss
+from tokenadapt.recipe.teacher_cache import TeacherCache
 from tokenadapt.tokens import get_calibration_tokens
 
 __all__ = ["TrainingError", "TrainingRun", "fit_scale_shift"]
@@ -92,7 +92,7 @@ class TrainingRun:
             # The teacher must stay the original model while the student's weights move.
             self.teacher = copy.deepcopy(adapter)
             self.teacher.model.requires_grad_(False).eval()
-            self.params = [p for p in self.model.parameters()]
+            self.params = list(self.model.parameters())
             for p in self.params:
                 p.requires_grad_(True)
         self.teacher_cache = TeacherCache(int(cfg.teacher_cache_gb * 2**30)) if cfg.teacher_cache_gb > 0 else None

@@ -20,9 +20,9 @@ from torch.utils.data import Dataset
 
 from tokenadapt.models.base import DepthAdapter
 from tokenadapt.models.lookup import as_adapter
-from tokenadapt.recipe.files import save_json
 from tokenadapt.recipe.artifacts import main_thread, plot_losses, progress_bar, save_result
 from tokenadapt.recipe.config import TrainConfig
+from tokenadapt.recipe.files import save_json
 from tokenadapt.recipe.run import TrainingError, TrainingRun
 
 __all__ = ["TrainConfig", "TrainResult", "TrainingError", "TrainingRun", "train_tokens"]
