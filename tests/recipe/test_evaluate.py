@@ -41,14 +41,23 @@ def test_ray_distance_ground_truth_is_scored_as_zdepth(tmp_path) -> None:
     oracle = oracle_adapter("depth")  # predicts z-depth exactly
     zspace = evaluate(oracle, tmp_path, depth_cap=100).variants["base"]["mean"]
     assert {k: zspace[k] for k in PERFECT} == pytest.approx(PERFECT, abs=1e-5)
-    native = evaluate(oracle, tmp_path, depth_cap=100, depth_space="native").variants["base"]["mean"]
-    assert native["abs_rel"] > 0.05  # z-depth against ray distance is off towards the corners
+    # A pinhole defaults to z-depth; compared as ray distance, a z-depth prediction is off towards the
+    # corners (no scale fixes that), so it is no longer perfect.
+    for alignment in ("none", "scale"):
+        raydist = evaluate(oracle, tmp_path, depth_cap=100, depth="raydist", alignment=alignment)
+        assert raydist.variants["base"]["mean"]["abs_rel"] > 0.05
+        assert raydist.settings["depth"] == "raydist"
 
 
-def test_ray_distance_without_camera_is_an_error(tmp_path) -> None:
-    write_dataset(tmp_path, n=1, meta={"depth_kind": "raydist"})
-    with pytest.raises(ValueError, match="no camera.*depth_space='native'"):
-        evaluate(oracle_adapter(), tmp_path)
+def test_ray_distance_without_camera(tmp_path) -> None:
+    # Updated with the sound protocol: ray-distance ground truth without a camera is scored as ray
+    # distance (no bins); only asking for z-depth needs the camera, and that error says so.
+    depths = write_dataset(tmp_path, n=1, meta={"depth_kind": "raydist"})
+    report = evaluate(oracle_adapter(), tmp_path, depth_cap=100)
+    assert report.settings["depth"] == "raydist" and report.variants["base"]["mean"]["bins"] == {}
+    assert report.variants["base"]["mean"]["valid_pixels"] == int((depths[0] > 1e-3).sum())
+    with pytest.raises(ValueError, match="converting needs each pixel's ray; pass camera="):
+        evaluate(oracle_adapter(), tmp_path, depth="zdepth")
 
 
 def test_report_files_and_token_variants(adapter, tmp_path) -> None:
@@ -65,8 +74,10 @@ def test_report_files_and_token_variants(adapter, tmp_path) -> None:
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["variants"]["base"]["mean"]["rmse"] == pytest.approx(report.variants["base"]["mean"]["rmse"])
     assert saved["settings"]["alignment"] == "scale_shift"
+    # Updated: a caption line states the protocol first, and the legacy column is on by default.
     table = (out / "metrics.md").read_text().splitlines()
-    assert len(table) == 4 and table[2].startswith("| base |") and table[3].startswith("| +tokens:cam_a |")
+    assert table[0].startswith("Depth compared: zdepth") and "legacy z-disparity AbsRel" in table[2]
+    assert len(table) == 6 and table[4].startswith("| base |") and table[5].startswith("| +tokens:cam_a |")
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["000.png"]
 
 

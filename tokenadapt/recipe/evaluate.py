@@ -1,23 +1,21 @@
 """Evaluate a depth model on a fisheye benchmark: the base model against one or more token files.
 
 For each variant (``base``, then one per token file, then baselines such as ``rectify``) every
-image is predicted, aligned to the ground truth (:mod:`~tokenadapt.recipe.align`) and scored
-(:mod:`~tokenadapt.recipe.metrics`). Results are written as ``metrics.json``, ``metrics.md`` and
-one figure per sample under ``figures/``.
-
-Ground truth stored as ray distance is turned into z-depth with the dataset's camera before
-scoring (``depth_space="zdepth"``, the default): a perspective model, and a model taught by
-calibration tokens to match it, predicts z-depth. ``depth_space="native"`` scores against the
-ground truth as stored.
+image is predicted and scored with the protocol of :mod:`~tokenadapt.recipe.protocol` (through
+:func:`~tokenadapt.recipe.score.compare`): ray distance through a fisheye camera and z-depth through
+a pinhole by default, ground truth converted with the dataset's camera, alignment fitted per image in
+the matching inverse depth, metrics over the image and by angle from the optical axis. With
+``legacy=True`` every image is also scored the old way (z-depth disparity, whole frame), as a
+labelled column for comparison. Results are written as ``metrics.json``, ``metrics.md`` and one
+figure per sample under ``figures/``.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -26,40 +24,17 @@ from torch.utils.data import Dataset
 from tokenadapt.models.base import DepthAdapter, as_adapter
 from tokenadapt.recipe._io import atomic_write, save_json
 from tokenadapt.recipe._tokens import base_model, check_token_files, with_token_file
-from tokenadapt.recipe.align import ALIGNMENTS, Alignment, align, default_alignment
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset
-from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.predict import infer
+from tokenadapt.recipe.protocol import DEFAULT_DEPTH_CAP, Depth, ProtocolName, ScoreOptions
+from tokenadapt.recipe.report import EvalReport
+from tokenadapt.recipe.score import compare, mean_scores
 
 __all__ = ["EvalReport", "evaluate", "evaluate_adapter", "zdepth_ground_truth"]
 
-DEFAULT_DEPTH_CAP = 80.0
 Predictor = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # images -> (native, covered)
-DepthSpace = Literal["zdepth", "native"]
 BASELINES = ("rectify",)
-
-
-@dataclass
-class EvalReport:
-    """Metrics per variant: ``variants[name] = {"mean": {...}, "images": [{"stem", ...}, ...]}``."""
-
-    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
-    settings: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"settings": self.settings, "variants": self.variants}
-
-    def to_markdown(self) -> str:
-        """A table, one row per variant, of the metrics averaged over images."""
-        header = "| variant | AbsRel ↓ | RMSE ↓ | δ1 ↑ | δ2 ↑ | δ3 ↑ | images |"
-        lines = [header, "|" + "---|" * 7]
-        for name, result in self.variants.items():
-            mean = result["mean"]
-            cells = [f"{mean[m]:.4f}" for m in METRIC_NAMES]
-            if "uncovered" in mean:
-                name = f"{name} ({100 * mean['uncovered']:.1f}% uncovered)"
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {mean['images']} |")
-        return "\n".join(lines) + "\n"
+_LEGACY_KEYS = ("abs_rel", "rmse", "delta1", "delta2", "delta3", "valid_pixels")
 
 
 def _batches(dataset: Dataset, batch_size: int) -> Iterator[dict[str, Any]]:
@@ -88,23 +63,31 @@ def zdepth_ground_truth(depth: torch.Tensor, meta: DatasetMeta, camera: Any = No
     """Ground truth as z-depth ``(B, H, W)``, and where it is defined (``(B, H, W)`` bool).
 
     Ray distance ``r`` becomes ``z = r * cos(theta)`` with the camera's pixel rays; pixels whose ray
-    points sideways or backwards (beyond 90 degrees off the axis) have no z-depth. ``camera``
+    points sideways or backwards (90 degrees or more off the axis) have no z-depth. ``camera``
     (a ``tokenadapt.fisheye`` camera) saves rebuilding it from ``meta.camera`` on every call.
     """
     if meta.depth_kind == "zdepth":
         return depth, torch.ones_like(depth, dtype=torch.bool)
-    if camera is None and meta.camera is None:
+    camera = camera if camera is not None else _meta_camera(meta, depth.shape[-2:])
+    if camera is None:
         raise ValueError(
             "the ground truth is ray distance (depth_kind='raydist') but dataset.json has no camera to turn "
-            "it into z-depth; add \"camera\": {...} to dataset.json, or evaluate with depth_space='native'"
+            "it into z-depth; add \"camera\": {...} to dataset.json, or evaluate with depth='raydist'"
         )
-    from tokenadapt.fisheye import raydist_to_zdepth
+    from tokenadapt.recipe.protocol import pixel_angles, to_depth
+
+    cos, _, has_ray = pixel_angles(camera, size=tuple(depth.shape[-2:]))
+    z, defined = to_depth(depth, gt_kind="raydist", depth="zdepth", cos=cos.to(depth.device), has_ray=has_ray.to(depth.device))
+    defined &= z > 0
+    return z.to(depth.dtype), defined
+
+
+def _meta_camera(meta: DatasetMeta, size: Sequence[int]) -> Any:
+    if meta.camera is None:
+        return None
     from tokenadapt.recipe.data import camera_from_dict
 
-    if camera is None:
-        camera = camera_from_dict(meta.camera, height=depth.shape[-2], width=depth.shape[-1])
-    zdepth, has_z = raydist_to_zdepth(depth, camera)  # negative behind the camera
-    return zdepth.clamp_min(0), has_z & (zdepth > 0)
+    return camera_from_dict(meta.camera, height=int(size[0]), width=int(size[1]))
 
 
 def evaluate_adapter(
@@ -112,29 +95,28 @@ def evaluate_adapter(
     dataset: Dataset,
     *,
     meta: DatasetMeta | None = None,
-    alignment: Alignment | None = None,
-    depth_cap: float | None = DEFAULT_DEPTH_CAP,
-    min_depth: float = 1e-3,
-    max_depth: float | None = None,
-    depth_space: DepthSpace = "zdepth",
+    options: ScoreOptions | None = None,
+    camera: Any = None,
+    legacy: bool = False,
     size: tuple[int, int] | None = None,
     batch_size: int = 1,
     keep: int = 0,
     predictor: Predictor | None = None,
+    **overrides: Any,
 ) -> tuple[list[dict[str, Any]], dict[str, dict[str, torch.Tensor]]]:
     """Score the model as it is now (no token handling) on every item of ``dataset``.
 
-    The trainer's validation calls this directly. Items are dicts as :class:`DepthDataset` yields.
+    Items are dicts as :class:`DepthDataset` yields. The model's ``takes_intrinsics`` attribute, when
+    true, makes a metric model's default alignment ``"none"``.
 
     Args:
         adapter: the depth model.
         dataset: items ``{"image": (3, H, W), "depth": (H, W), "mask": (H, W), "stem": str}``.
         meta: the dataset's declarations (``depth_kind``, camera); ``None`` = z-depth ground truth.
-        alignment: ``"none"``, ``"median"``, ``"scale_shift"``; ``None`` picks by output kind.
-        depth_cap: the largest aligned depth (metres).
-        min_depth: smallest ground-truth depth scored.
-        max_depth: largest ground-truth depth scored; ``None`` = ``depth_cap``.
-        depth_space: ``"zdepth"`` (ray-distance ground truth converted) or ``"native"``.
+        options: the protocol (:class:`~tokenadapt.recipe.protocol.ScoreOptions`); its fields may
+            also be given as keywords (``depth=``, ``alignment=``, ``depth_cap=``, ``angle_bins=``, ...).
+        camera: the images' camera; ``None`` = ``meta.camera`` (no camera: no angle bins).
+        legacy: also score each image with the old protocol (``row["legacy"]``).
         size: run the model at this ``(h, w)``; ``None`` = each image's nearest valid size.
         batch_size: images per forward pass (consecutive images of one size).
         keep: keep the aligned predictions of the first ``keep`` images (for figures).
@@ -142,55 +124,57 @@ def evaluate_adapter(
             replacing the model call (baselines); ``None`` runs the model.
 
     Returns:
-        ``(rows, kept)``: one metrics dict per image (with ``"stem"``), and for the kept images
-        ``{stem: {"image", "gt", "valid", "pred"}}``.
+        ``(rows, kept)``: one row per image (:mod:`~tokenadapt.recipe.score`, with ``"stem"``), and
+        for the kept images ``{stem: {"image", "gt", "valid", "pred"}}`` (ground truth as compared).
+
+    Raises:
+        ValueError: bad options, or no image of the dataset has a pixel that can be scored.
     """
     meta = meta or DatasetMeta()
-    method = alignment or default_alignment(adapter.output_kind)
-    if method not in ALIGNMENTS:
-        raise ValueError(f"alignment={method!r}; expected one of {ALIGNMENTS} or None")
-    if depth_space not in ("zdepth", "native"):
-        raise ValueError(f"depth_space={depth_space!r}; expected 'zdepth' or 'native'")
-    if not isinstance(batch_size, int) or batch_size < 1:
+    opts = (options or ScoreOptions()).with_overrides(**overrides)
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r}; expected a positive int")
+    intrinsics = bool(getattr(adapter, "takes_intrinsics", False))
+    old = ScoreOptions(protocol="legacy-zdisparity", alignment=opts.alignment, angle_bins=(), depth_cap=opts.depth_cap,
+                       min_depth=opts.min_depth, max_depth=opts.max_depth)
     rows: list[dict[str, Any]] = []
     kept: dict[str, dict[str, torch.Tensor]] = {}
-    camera = None  # built from meta.camera once, at the first batch that needs it
     with torch.no_grad():
         for batch in _batches(dataset, batch_size):
             images = batch["image"].to(adapter.device)
             gt = batch["depth"].to(adapter.device).float()
-            defined = torch.ones_like(gt, dtype=torch.bool)
-            if depth_space == "zdepth" and meta.depth_kind == "raydist":
-                if camera is None and meta.camera is not None:
-                    from tokenadapt.recipe.data import camera_from_dict
-
-                    camera = camera_from_dict(meta.camera, height=gt.shape[-2], width=gt.shape[-1])
-                gt, defined = zdepth_ground_truth(gt, meta, camera)
-            if predictor is None:
-                native, covered = infer(adapter, images, size=size), None
-            else:
-                native, covered = predictor(images)
-            valid = valid_mask(gt, batch["mask"].to(gt.device) & defined, min_depth=min_depth,
-                               max_depth=max_depth if max_depth is not None else depth_cap)
-            scored = valid if covered is None else valid & covered
-            depth = align(native.float(), gt, scored, output_kind=adapter.output_kind, method=method,
-                          depth_cap=depth_cap)
-            for i, metrics in enumerate(batch_metrics(depth, gt, scored)):
+            if camera is None and meta.camera is not None:  # built once, at the first batch
+                camera = _meta_camera(meta, gt.shape[-2:])
+            native, covered = (infer(adapter, images, size=size), None) if predictor is None else predictor(images)
+            common = dict(output_kind=adapter.output_kind, gt_kind=meta.depth_kind, camera=camera,
+                          intrinsics=intrinsics, covered=covered)
+            result = compare(native.float(), gt, batch["mask"].to(gt.device), options=opts, **common)
+            past = None
+            if legacy and (camera is not None or meta.depth_kind == "zdepth"):
+                past = compare(native.float(), gt, batch["mask"].to(gt.device), options=old, **common).rows
+            for i, row in enumerate(result.rows):
                 stem = batch["stem"][i]
-                if covered is not None:
-                    metrics["uncovered"] = 1.0 - float(scored[i].sum()) / max(int(valid[i].sum()), 1)
-                rows.append({"stem": stem, **metrics})
+                if past is not None:
+                    row["legacy"] = {k: past[i][k] for k in _LEGACY_KEYS}
+                rows.append({"stem": stem, **row})
                 if len(kept) < keep:
-                    kept[stem] = {"image": images[i].cpu(), "gt": gt[i].cpu(), "valid": valid[i].cpu(),
-                                  "pred": depth[i].cpu()}
+                    kept[stem] = {"image": images[i].cpu(), "gt": result.gt[i].cpu(), "valid": result.valid[i].cpu(),
+                                  "pred": result.depth[i].cpu()}
+    if rows and not any(r["valid_pixels"] > 0 for r in rows):
+        raise ValueError(
+            f"no pixel of the {len(rows)} image(s) can be scored ({sum(r['undefined_pixels'] for r in rows)} where "
+            f"the compared depth is undefined); check the ground truth (0 / negative = no measurement), the masks, "
+            f"min_depth={opts.min_depth} and max_depth / depth_cap, or compare depth='raydist' past 90 degrees"
+        )
     return rows, kept
 
 
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    mean = mean_metrics(rows)
-    if rows and "uncovered" in rows[0]:
-        mean["uncovered"] = sum(r["uncovered"] for r in rows) / len(rows)
+    mean = mean_scores(rows)
+    olds = [r["legacy"] for r in rows if r.get("legacy") is not None]
+    if olds:
+        mean["legacy"] = mean_scores([{**o, "scored": o["valid_pixels"] > 0} for o in olds])
+        mean["legacy"].pop("bins", None)
     return {"mean": mean, "images": rows}
 
 
@@ -210,11 +194,15 @@ def evaluate(
     *,
     tokens: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | None = None,
     out_dir: str | os.PathLike[str] | None = None,
-    alignment: Alignment | None = None,
+    depth: Depth | None = None,
+    alignment: str | None = None,
+    protocol: ProtocolName = "sound",
+    angle_bins: Sequence[float] | None = None,
+    max_angle: float | None = None,
+    legacy: bool = True,
     depth_cap: float | None = None,
     min_depth: float | None = None,
     max_depth: float | None = None,
-    depth_space: DepthSpace = "zdepth",
     baselines: Sequence[str] = (),
     size: tuple[int, int] | None = None,
     batch_size: int = 1,
@@ -230,13 +218,20 @@ def evaluate(
         tokens: token file(s); each is loaded, scored and removed again. A model that already
             carries tokens is scored as ``base`` (tokens disabled) and ``+tokens`` (as it is).
         out_dir: where ``metrics.json``, ``metrics.md`` and ``figures/`` go; ``None`` writes nothing.
-        alignment: ``"none"`` / ``"median"`` / ``"scale_shift"``; ``None`` = ``"none"`` for metric
-            models and ``"scale_shift"`` (MiDaS protocol) for relative ones.
+        depth: ``"raydist"`` or ``"zdepth"``; ``None`` = ray distance for a fisheye camera, z-depth
+            for a pinhole, the ground truth's form when dataset.json has no camera.
+        alignment: ``"none"`` / ``"median"`` / ``"scale"`` / ``"scale_shift"``; ``None`` =
+            ``"scale_shift"`` for relative models, ``"scale"`` for metric ones, ``"none"`` for a model
+            that takes the intrinsics.
+        protocol: ``"sound"`` or ``"legacy-zdisparity"`` (the old protocol as the main one).
+        angle_bins: bin edges in degrees from the axis; ``None`` = 0-30, 30-60, 60-90, >90 when
+            dataset.json has a camera; ``()`` = none.
+        max_angle: leave out pixels further than this from the axis (degrees).
+        legacy: add the old protocol's AbsRel and delta1 as a labelled column.
         depth_cap: the largest aligned depth in metres; ``None`` = dataset.json's ``depth_cap``,
             else 80.
         min_depth: smallest ground-truth depth scored; ``None`` = dataset.json's (1 mm).
         max_depth: largest ground-truth depth scored; ``None`` = ``depth_cap``.
-        depth_space: ``"zdepth"`` or ``"native"`` (see the module docstring).
         baselines: extra variants: ``"rectify"`` (undistort, predict, warp back; needs the
             dataset's camera).
         size: run the model at this ``(h, w)``; ``None`` = each image's nearest valid size.
@@ -256,20 +251,22 @@ def evaluate(
     meta = getattr(dataset, "meta", None) or DatasetMeta()
     if "rectify" in baselines and meta.camera is None:
         raise ValueError("the rectify baseline needs the dataset's camera; add \"camera\" to dataset.json")
+    opts = ScoreOptions(depth=depth, alignment=alignment, protocol=protocol,  # type: ignore[arg-type]
+                        angle_bins=None if angle_bins is None else tuple(angle_bins), max_angle=max_angle,
+                        depth_cap=depth_cap if depth_cap is not None else (meta.depth_cap or DEFAULT_DEPTH_CAP),
+                        min_depth=min_depth if min_depth is not None else meta.min_depth, max_depth=max_depth)
+    camera = None
+    if meta.camera is not None:
+        from tokenadapt.recipe.data import camera_from_dict
+
+        camera = camera_from_dict(meta.camera)  # its size is checked against each image when scoring
     if device is not None:
         adapter.model.to(device)
-    cap = depth_cap if depth_cap is not None else (meta.depth_cap or DEFAULT_DEPTH_CAP)
-    settings = {
-        "model": type(adapter.model).__name__, "output_kind": adapter.output_kind,
-        "alignment": alignment or default_alignment(adapter.output_kind), "depth_cap": cap,
-        "min_depth": min_depth if min_depth is not None else meta.min_depth, "max_depth": max_depth,
-        "depth_space": depth_space, "depth_kind": meta.depth_kind, "images": len(dataset),  # type: ignore[arg-type]
-        "tokens": [str(f) for f in files],
-    }
-    common = dict(meta=meta, alignment=alignment, depth_cap=cap, min_depth=settings["min_depth"],
-                  max_depth=max_depth, depth_space=depth_space, size=size, batch_size=batch_size,
+    common = dict(meta=meta, options=opts, camera=camera, legacy=legacy and protocol == "sound", size=size, batch_size=batch_size,
                   keep=num_figures if out_dir is not None else 0)
-    report = EvalReport(settings=settings)
+    report = EvalReport(settings={"model": type(adapter.model).__name__, "output_kind": adapter.output_kind,
+                                  "depth_kind": meta.depth_kind, "images": len(dataset),  # type: ignore[arg-type]
+                                  "tokens": [str(f) for f in files]})
     figures: dict[str, dict[str, Any]] = {}
 
     def run(name: str, **extra: Any) -> None:
@@ -292,9 +289,26 @@ def evaluate(
 
         with base_model(adapter):
             run("rectify", predictor=RectifyPredictor(adapter, meta.camera, size=size))
+    report.settings.update(_settings(opts, adapter, meta, camera, report))
     if out_dir is not None:
         _write(Path(out_dir), report, figures)
     return report
+
+
+def _settings(opts: ScoreOptions, adapter: DepthAdapter, meta: DatasetMeta, camera: Any,
+              report: EvalReport) -> dict[str, Any]:
+    """The protocol as resolved for this dataset and model, for the report."""
+    base = report.variants["base"]["mean"]
+    has_bins = bool(base.get("bins"))
+    return {**opts.to_dict(), "depth": opts.resolved_depth(camera, meta.depth_kind),
+            "alignment": opts.resolved_alignment(adapter.output_kind,
+                                                 intrinsics=bool(getattr(adapter, "takes_intrinsics", False))),
+            "angle_bins": list(base.get("bins", {})) if has_bins else [],
+            "angle_bins_note": "" if has_bins else "no camera in dataset.json: no angle bins",
+            "undefined_pixels": base.get("undefined_pixels", 0),
+            "averaging": "per image, then the mean over images (each image weighs one); a bin's mean is over "
+                         "the images with pixels in it",
+            "legacy": "z-depth disparity, old default alignment, whole frame" if base.get("legacy") else None}
 
 
 def _has_tokens(adapter: DepthAdapter) -> bool:
