@@ -133,3 +133,71 @@ def test_rectify_baseline_reports_the_uncovered_share(tmp_path) -> None:
     assert uncovered == pytest.approx(1 - inside.mean(), abs=0.06)
     assert 0.1 < uncovered < 0.9
     assert "uncovered" in report.to_markdown()
+
+
+def _wide_camera(fov: float, height: int = 28, width: int = 42) -> dict:
+    f = (width / 2) / (math.radians(fov) / 2)  # equidistant, fov across the width
+    return {"model": "kannala_brandt", "fx": f, "fy": f, "cx": (width - 1) / 2, "cy": (height - 1) / 2,
+            "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0, "width": width, "height": height, "max_theta": math.pi}
+
+
+def _theta(camera: dict) -> np.ndarray:
+    v, u = np.mgrid[: camera["height"], : camera["width"]]
+    return np.hypot(u - camera["cx"], v - camera["cy"]) / camera["fx"]
+
+
+def test_fisheye_past_180_degrees_is_scored_in_ray_distance_with_bins(tmp_path) -> None:
+    # The stored depth is ray distance and the oracle predicts its inverse exactly: perfect in ray
+    # distance at every angle; in z-depth the pixels from 90 degrees on are left out and counted.
+    camera = _wide_camera(220.0)
+    depths = write_dataset(tmp_path, n=2, meta={"depth_kind": "raydist", "camera": camera})
+    theta = _theta(camera)
+    measured = depths[0] > 1e-3
+    report = evaluate(oracle_adapter(), tmp_path, depth_cap=100)
+    mean = report.variants["base"]["mean"]
+    assert report.settings["depth"] == "raydist" and report.settings["alignment"] == "scale_shift"
+    assert {k: mean[k] for k in PERFECT} == pytest.approx(PERFECT, abs=1e-5)
+    assert list(mean["bins"]) == ["0-30", "30-60", "60-90", ">90"]
+    assert mean["bins"][">90"]["valid_pixels"] == sum(int(((d > 1e-3) & (theta > math.pi / 2)).sum()) for d in depths)
+    assert mean["bins"][">90"]["abs_rel"] == pytest.approx(0.0, abs=1e-5)
+    z = evaluate(oracle_adapter(), tmp_path, depth_cap=100, depth="zdepth").variants["base"]["mean"]
+    past_90 = measured & (np.cos(theta) <= 1e-6)
+    assert z["bins"][">90"]["images"] == 0 and z["undefined_pixels"] >= int(past_90.sum()) > 0
+    text = report.to_markdown()
+    assert "AbsRel ↓ by angle from the optical axis" in text and "| base | 0.0000 (2) |" in text
+    assert "legacy z-disparity AbsRel" in text  # the old protocol, labelled, for comparison
+    assert mean["legacy"]["abs_rel"] > 0.01  # perfect in ray distance is not perfect in z-disparity
+
+
+def test_options_reach_the_evaluator(tmp_path) -> None:
+    camera = _wide_camera(180.0)
+    write_dataset(tmp_path, n=1, meta={"depth_kind": "raydist", "camera": camera})
+    report = evaluate(oracle_adapter(), tmp_path, depth_cap=100, angle_bins=(0, 45, 90), max_angle=80.0,
+                      legacy=False, alignment="scale_shift")
+    mean = report.variants["base"]["mean"]
+    assert list(mean["bins"]) == ["0-45", "45-90"] and mean["beyond_max_angle"] > 0 and "legacy" not in mean
+    assert report.settings["max_angle"] == 80.0 and report.settings["averaging"].startswith("per image")
+    old = evaluate(oracle_adapter(), tmp_path, depth_cap=100, protocol="legacy-zdisparity")
+    assert old.settings["depth"] == "zdepth" and old.settings["protocol"] == "legacy-zdisparity"
+    rows, _ = evaluate_adapter(oracle_adapter(), DepthDataset(tmp_path), meta=DepthDataset(tmp_path).meta,
+                               alignment="median", depth_cap=50.0, angle_bins=())
+    assert rows[0]["bins"] == {} and rows[0]["scored"]
+    with pytest.raises(TypeError, match=r"unknown score options \['depth_space'\]"):
+        evaluate_adapter(oracle_adapter(), DepthDataset(tmp_path), depth_space="native")
+    with pytest.raises(ValueError, match="depth='ray'"):
+        evaluate(oracle_adapter(), tmp_path, depth="ray")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="angle_bins="):
+        evaluate(oracle_adapter(), tmp_path, angle_bins=(90, 0))
+
+
+def test_angle_bins_without_a_camera_are_an_error(tmp_path) -> None:
+    write_dataset(tmp_path, n=1)
+    assert evaluate(oracle_adapter(), tmp_path).settings["angle_bins_note"].startswith("no camera")
+    with pytest.raises(ValueError, match="angle_bins needs each pixel's angle"):
+        evaluate(oracle_adapter(), tmp_path, angle_bins=(0, 30, 90))
+
+
+def test_all_invalid_ground_truth_is_refused(tmp_path) -> None:
+    write_dataset(tmp_path, n=2, transform=lambda z: np.zeros_like(z))
+    with pytest.raises(ValueError, match="no pixel of the 2 image"):
+        evaluate(oracle_adapter(), tmp_path)

@@ -175,7 +175,8 @@ def align_fit(
         )
     p, g, valid = pred.double(), gt.double(), valid.bool()
     fitted = valid.sum((1, 2)) >= MIN_FIT_PIXELS[method]
-    ones, zeros = torch.ones(len(p), dtype=p.dtype, device=p.device), torch.zeros(len(p), dtype=p.dtype, device=p.device)
+    ones = torch.ones(len(p), dtype=p.dtype, device=p.device)
+    zeros = torch.zeros_like(ones)
     scale, shift = ones, zeros
     if method == "none":
         depth = p

@@ -30,7 +30,7 @@ from tokenadapt.recipe.protocol import DEFAULT_DEPTH_CAP, Depth, ProtocolName, S
 from tokenadapt.recipe.report import EvalReport
 from tokenadapt.recipe.score import compare, mean_scores
 
-__all__ = ["EvalReport", "evaluate", "evaluate_adapter", "zdepth_ground_truth"]
+__all__ = ["EvalReport", "evaluate", "evaluate_adapter"]
 
 Predictor = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # images -> (native, covered)
 BASELINES = ("rectify",)
@@ -57,29 +57,6 @@ def _stack(items: list[dict[str, Any]]) -> dict[str, Any]:
         "mask": torch.stack([i["mask"] for i in items]),
         "stem": [i["stem"] for i in items],
     }
-
-
-def zdepth_ground_truth(depth: torch.Tensor, meta: DatasetMeta, camera: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ground truth as z-depth ``(B, H, W)``, and where it is defined (``(B, H, W)`` bool).
-
-    Ray distance ``r`` becomes ``z = r * cos(theta)`` with the camera's pixel rays; pixels whose ray
-    points sideways or backwards (90 degrees or more off the axis) have no z-depth. ``camera``
-    (a ``tokenadapt.fisheye`` camera) saves rebuilding it from ``meta.camera`` on every call.
-    """
-    if meta.depth_kind == "zdepth":
-        return depth, torch.ones_like(depth, dtype=torch.bool)
-    camera = camera if camera is not None else _meta_camera(meta, depth.shape[-2:])
-    if camera is None:
-        raise ValueError(
-            "the ground truth is ray distance (depth_kind='raydist') but dataset.json has no camera to turn "
-            "it into z-depth; add \"camera\": {...} to dataset.json, or evaluate with depth='raydist'"
-        )
-    from tokenadapt.recipe.protocol import pixel_angles, to_depth
-
-    cos, _, has_ray = pixel_angles(camera, size=tuple(depth.shape[-2:]))
-    z, defined = to_depth(depth, gt_kind="raydist", depth="zdepth", cos=cos.to(depth.device), has_ray=has_ray.to(depth.device))
-    defined &= z > 0
-    return z.to(depth.dtype), defined
 
 
 def _meta_camera(meta: DatasetMeta, size: Sequence[int]) -> Any:
@@ -135,8 +112,8 @@ def evaluate_adapter(
     if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r}; expected a positive int")
     intrinsics = bool(getattr(adapter, "takes_intrinsics", False))
-    old = ScoreOptions(protocol="legacy-zdisparity", alignment=opts.alignment, angle_bins=(), depth_cap=opts.depth_cap,
-                       min_depth=opts.min_depth, max_depth=opts.max_depth)
+    old = ScoreOptions(protocol="legacy-zdisparity", alignment=opts.alignment, angle_bins=(),
+                       depth_cap=opts.depth_cap, min_depth=opts.min_depth, max_depth=opts.max_depth)
     rows: list[dict[str, Any]] = []
     kept: dict[str, dict[str, torch.Tensor]] = {}
     with torch.no_grad():
@@ -262,8 +239,8 @@ def evaluate(
         camera = camera_from_dict(meta.camera)  # its size is checked against each image when scoring
     if device is not None:
         adapter.model.to(device)
-    common = dict(meta=meta, options=opts, camera=camera, legacy=legacy and protocol == "sound", size=size, batch_size=batch_size,
-                  keep=num_figures if out_dir is not None else 0)
+    common = dict(meta=meta, options=opts, camera=camera, legacy=legacy and protocol == "sound", size=size,
+                  batch_size=batch_size, keep=num_figures if out_dir is not None else 0)
     report = EvalReport(settings={"model": type(adapter.model).__name__, "output_kind": adapter.output_kind,
                                   "depth_kind": meta.depth_kind, "images": len(dataset),  # type: ignore[arg-type]
                                   "tokens": [str(f) for f in files]})

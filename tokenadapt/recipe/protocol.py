@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 import torch
 
-from tokenadapt.recipe.align import ALIGNMENTS, MIN_FIT_PIXELS, Alignment, default_alignment, legacy_alignment
+from tokenadapt.recipe.align import ALIGNMENTS, Alignment, default_alignment, legacy_alignment
 
 __all__ = [
     "DEFAULT_ANGLE_BINS",
@@ -147,13 +147,11 @@ class ScoreOptions:
             return self.depth
         return default_depth(camera, gt_kind)
 
-    def min_fit_pixels(self, output_kind: str, *, intrinsics: bool = False) -> int:
-        return MIN_FIT_PIXELS[self.resolved_alignment(output_kind, intrinsics=intrinsics)]
-
 
 def _check_bins(edges: Sequence[float]) -> tuple[float, ...]:
     if isinstance(edges, (str, bytes)) or not isinstance(edges, Sequence):
-        raise ValueError(f"angle_bins={edges!r}; expected a sequence of increasing edges in degrees, e.g. (0, 30, 60, 90, inf)")
+        raise ValueError(f"angle_bins={edges!r}; expected a sequence of increasing edges in degrees, "
+                         "e.g. (0, 30, 60, 90, inf)")
     try:
         out = tuple(float(e) for e in edges)
     except (TypeError, ValueError) as err:
@@ -225,8 +223,12 @@ def pixel_angles(camera: Any = None, rays: torch.Tensor | None = None, *, batch:
         if rays.ndim == 4 and rays.shape[0] not in (1, batch):
             raise ValueError(f"{rays.shape[0]} cameras/rays for a batch of {batch} images; give one or {batch}")
         rays, has_ray = rays.expand(batch, *rays.shape[-3:]), has_ray.expand(batch, *has_ray.shape[-2:])
-    cos = torch.where(has_ray, rays[..., 2], torch.ones_like(rays[..., 2])).clamp(-1.0, 1.0)
-    return cos, torch.rad2deg(torch.acos(cos)), has_ray
+    unit = torch.where(has_ray[..., None], rays, torch.tensor([0.0, 0.0, 1.0], dtype=rays.dtype, device=rays.device))
+    cos = unit[..., 2].clamp(-1.0, 1.0)
+    # atan2 keeps full precision near 0 and 180 degrees, where acos loses it; rounding to 1e-9
+    # degrees puts a ray that sits on a bin edge (up to float noise) in the bin that starts there.
+    degrees = torch.rad2deg(torch.atan2(torch.hypot(unit[..., 0], unit[..., 1]), unit[..., 2]))
+    return cos, torch.round(degrees * 1e9) / 1e9, has_ray
 
 
 def _camera_rays(camera: Any, size: tuple[int, int] | None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -131,7 +131,8 @@ def compare(
                          "(and its dtype: fp16 overflows) before scoring it")
     fit = align_fit(pred.to(gt.device).double(), target, scored, output_kind=output_kind, method=alignment,
                     depth_cap=opts.depth_cap)
-    counts = {"undefined_pixels": (measured & ~defined).sum((1, 2)).tolist(), "beyond_max_angle": beyond.sum((1, 2)).tolist()}
+    counts = {"undefined_pixels": (measured & ~defined).sum((1, 2)).tolist(),
+              "beyond_max_angle": beyond.sum((1, 2)).tolist()}
     labels = angle_bin_labels(bins) if bins else []
     rows = [_row(i, fit, target, scored, degrees, bins, labels, counts) for i in range(b)]
     if share is not None:
@@ -139,7 +140,8 @@ def compare(
             row["uncovered"] = float(value)
     settings = {"protocol": opts.protocol, "depth": depth, "gt_kind": gt_kind, "alignment": alignment,
                 "angle_bins": list(bins), "max_angle": opts.max_angle, "depth_cap": opts.depth_cap,
-                "min_depth": opts.min_depth, "max_depth": opts.max_depth if opts.max_depth is not None else opts.depth_cap}
+                "min_depth": opts.min_depth,
+                "max_depth": opts.max_depth if opts.max_depth is not None else opts.depth_cap}
     return Comparison(rows, fit.depth, target.float(), scored, None if degrees is None else degrees.float(), settings)
 
 
