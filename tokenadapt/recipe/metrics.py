@@ -1,7 +1,8 @@
 """Depth metrics (Eigen et al.): AbsRel, RMSE and the threshold accuracies delta1..3.
 
 All functions take depth in metres after alignment (see :mod:`tokenadapt.recipe.align`) and a
-boolean mask of the pixels to score. These are the package's canonical definitions:
+boolean mask of the pixels to score; :mod:`tokenadapt.recipe.score` applies them over the image and
+per angle bin under the evaluation protocol. These are the package's canonical definitions:
 
 * ``abs_rel = mean(|d - d*| / d*)``
 * ``rmse = sqrt(mean((d - d*)^2))``

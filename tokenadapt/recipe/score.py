@@ -180,21 +180,47 @@ def _refuse_empty(rows: list[dict[str, Any]], comparison: Comparison) -> None:
     )
 
 
-def score_batch(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *, output_kind: str,
-                **kwargs: Any) -> list[dict[str, Any]]:
+def score_batch(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    *,
+    output_kind: str,
+    gt_kind: Depth | None = None,
+    camera: Any = None,
+    rays: torch.Tensor | None = None,
+    intrinsics: bool = False,
+    covered: torch.Tensor | None = None,
+    options: ScoreOptions | None = None,
+    **overrides: Any,
+) -> list[dict[str, Any]]:
     """One row per image of ``(B, H, W)`` inputs; arguments as :func:`compare`.
 
     Raises:
         ValueError: when no image has a valid pixel (an image without any is an unscored row).
     """
-    comparison = compare(pred, gt, valid, output_kind=output_kind, **kwargs)
+    comparison = compare(pred, gt, valid, output_kind=output_kind, gt_kind=gt_kind, camera=camera, rays=rays,
+                         intrinsics=intrinsics, covered=covered, options=options, **overrides)
     _refuse_empty(comparison.rows, comparison)
     return comparison.rows
 
 
-def score(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *, output_kind: str,
-          camera: Any = None, rays: torch.Tensor | None = None, **kwargs: Any) -> dict[str, Any]:
-    """The row of one image ``(H, W)``; ``camera`` unbatched, ``rays`` ``(H, W, 3)``; else as :func:`compare`.
+def score(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    *,
+    output_kind: str,
+    gt_kind: Depth | None = None,
+    camera: Any = None,
+    rays: torch.Tensor | None = None,
+    intrinsics: bool = False,
+    covered: torch.Tensor | None = None,
+    options: ScoreOptions | None = None,
+    **overrides: Any,
+) -> dict[str, Any]:
+    """The row of one image: ``pred``, ``gt``, ``valid``, ``covered`` ``(H, W)``, ``camera`` unbatched,
+    ``rays`` ``(H, W, 3)``; else as :func:`compare`.
 
     Raises:
         ValueError: when the image has no valid pixel.
@@ -202,8 +228,9 @@ def score(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = Non
     if not isinstance(pred, torch.Tensor) or pred.ndim != 2:
         shape = tuple(pred.shape) if isinstance(pred, torch.Tensor) else type(pred).__name__
         raise ValueError(f"pred has shape {shape}; score() takes one image (H, W), score_batch() takes (B, H, W)")
-    return score_batch(pred[None], _one(gt), _one(valid), output_kind=output_kind, camera=camera,
-                       rays=_one(rays), **kwargs)[0]
+    return score_batch(pred[None], _one(gt), _one(valid), output_kind=output_kind, gt_kind=gt_kind, camera=camera,
+                       rays=_one(rays), intrinsics=intrinsics, covered=_one(covered), options=options,
+                       **overrides)[0]
 
 
 def _one(t: torch.Tensor | None) -> torch.Tensor | None:
