@@ -21,8 +21,8 @@ import math
 import torch
 
 from tokenadapt.fisheye import KannalaBrandt, Pinhole, UnifiedCamera
+from tokenadapt.recipe import mean_scores, score_batch
 from tokenadapt.synthetic import SyntheticDepthDataset, camera_rays, load_sandbox_model
-from tokenadapt_lab.sandbox_metrics import evaluate_disparity
 
 MAX_DEPTH = 80.0
 
@@ -35,7 +35,9 @@ def priors(size: int) -> dict[str, torch.Tensor]:
 
 def score(pred: torch.Tensor, data: dict[str, torch.Tensor]) -> dict[str, float]:
     pred = pred.expand_as(data["depth"]) if pred.ndim == 2 else pred
-    return evaluate_disparity(pred, data["depth"], data["valid"], max_depth=MAX_DEPTH)
+    rows = score_batch(pred, data["depth"], data["valid"], output_kind="disparity", depth="zdepth", angle_bins=(),
+                       max_depth=MAX_DEPTH)
+    return mean_scores(rows)
 
 
 def baseline_rows(data: dict[str, torch.Tensor], size: int) -> dict[str, dict[str, float]]:

@@ -9,8 +9,9 @@ same thing:
   lenses, and through the unified (Mei) model; plus perspective renders for the
   backward-compatibility check;
 - variants: the base model, + calibration tokens, rectify (undistort, predict, warp back),
-  full fine-tuning with the same loss; metrics AbsRel / δ1 after scale-and-shift alignment in
-  disparity space (the MiDaS protocol), on valid pixels with a depth cap.
+  full fine-tuning with the same loss; metrics AbsRel / RMSE / δ1 by the library's protocol
+  (fisheye: ray distance, aligned in inverse ray distance, binned by angle from the axis), on
+  valid pixels with a depth cap; the old z-disparity protocol kept as ``legacy_*`` columns.
 """
 
 from __future__ import annotations
@@ -30,10 +31,8 @@ from torch.utils.data import Dataset
 from tokenadapt.config import DEFAULT_M
 from tokenadapt.fisheye import KannalaBrandt, Pinhole, UnifiedCamera, sample_fisheye_cameras
 from tokenadapt.models import GenericAdapter
-from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, train_tokens
-from tokenadapt.recipe.align import align
+from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, mean_scores, score_batch, train_tokens
 from tokenadapt.recipe.baselines import rectify
-from tokenadapt.recipe.metrics import batch_metrics, mean_metrics, valid_mask
 from tokenadapt.synthetic.dataset import SyntheticDepthDataset
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model
 from tokenadapt.tokens import get_calibration_tokens
@@ -65,6 +64,7 @@ class TestSet:
     name: str
     images: torch.Tensor  # (N, 3, H, W)
     depth: torch.Tensor  # (N, H, W) z-depth, 0 where invalid
+    raydist: torch.Tensor  # (N, H, W) distance along each pixel's ray, 0 where invalid
     valid: torch.Tensor  # (N, H, W) bool
     cameras: list[Any]
     fisheye: bool
@@ -137,19 +137,28 @@ def make_test_sets(cfg: ExperimentConfig, kinds: list[str] | None = None) -> dic
             gen_cams = [data.camera_for(i) for i in range(len(data))]
             out[f"{family}/{kind}"] = TestSet(
                 f"{family}/{kind}", torch.stack([it["image"] for it in items]), torch.stack([it["depth"] for it in items]),
-                torch.stack([it["valid"] for it in items]), gen_cams, kind != "perspective",
+                torch.stack([it["raydist"] for it in items]), torch.stack([it["valid"] for it in items]), gen_cams,
+                kind != "perspective",
             )
     return out
 
 
-def score(pred_disparity: torch.Tensor, test: TestSet, cfg: ExperimentConfig, covered: torch.Tensor | None = None) -> dict[str, float]:
-    """Mean metrics after per-image scale-and-shift alignment in disparity space."""
-    valid = valid_mask(test.depth, test.valid, max_depth=cfg.depth_cap)
-    if covered is not None:
-        valid = valid & covered
-    depth = align(pred_disparity, test.depth, valid, output_kind="disparity", method="scale_shift", depth_cap=cfg.depth_cap)
-    summary = mean_metrics(batch_metrics(depth, test.depth, valid))
-    summary["covered"] = float(valid.sum() / valid_mask(test.depth, test.valid, max_depth=cfg.depth_cap).sum().clamp_min(1))
+def score(pred_disparity: torch.Tensor, test: TestSet, cfg: ExperimentConfig, covered: torch.Tensor | None = None) -> dict[str, Any]:
+    """Mean metrics by the library's protocol (`tokenadapt.recipe.score_batch`), per image.
+
+    Fisheye sets compare ray distance, aligned by scale and shift in inverse ray distance, with
+    metrics also binned by angle from the axis; perspective sets compare z-depth. ``legacy_*``
+    keys hold the old whole-frame z-disparity protocol for comparison. ``covered`` is the mean
+    share of scorable pixels a method predicted (rectify covers less than the frame).
+    """
+    rows = score_batch(pred_disparity, test.raydist, test.valid, output_kind="disparity", gt_kind="raydist",
+                       camera=test.cameras, covered=covered, depth_cap=cfg.depth_cap)
+    summary: dict[str, Any] = mean_scores(rows)
+    legacy = mean_scores(score_batch(pred_disparity, test.depth, test.valid, output_kind="disparity", gt_kind="zdepth",
+                                     camera=test.cameras, covered=covered, depth_cap=cfg.depth_cap,
+                                     protocol="legacy-zdisparity", angle_bins=()))
+    summary.update({f"legacy_{k}": legacy[k] for k in ("abs_rel", "rmse", "delta1")})
+    summary["covered"] = 1.0 - summary.get("uncovered", 0.0)
     return summary
 
 

@@ -19,8 +19,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from tokenadapt.recipe import fit_scale_shift, mean_scores, score_batch
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
-from tokenadapt_lab.sandbox_metrics import align_scale_shift, evaluate_disparity
 
 __all__ = ["SandboxTrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
 
@@ -65,7 +65,8 @@ def ssi_loss(pred: torch.Tensor, gt_disp: torch.Tensor, mask: torch.Tensor) -> t
     Returns:
         ``(loss, aligned)``: the scalar loss and the aligned prediction ``(B, H, W)``.
     """
-    aligned = align_scale_shift(pred, gt_disp, mask)
+    scale, shift = fit_scale_shift(pred, gt_disp, mask)  # (B,), (B,)
+    aligned = scale[:, None, None] * pred + shift[:, None, None]
     m = mask.float()
     err = ((aligned - gt_disp) ** 2 * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1)
     return err.mean(), aligned
@@ -172,4 +173,7 @@ def evaluate(model: SandboxDepthModel, data: dict[str, torch.Tensor], batch_size
     """AbsRel / delta1 of ``model`` on stacked renders (``SyntheticDepthDataset.stack`` output)."""
     model.eval()
     preds = [model(data["image"][i : i + batch_size].float() / 255) for i in range(0, data["image"].shape[0], batch_size)]
-    return evaluate_disparity(torch.cat(preds), data["depth"], data["valid"])
+    # The library's protocol; pinhole renders, so z-depth, aligned by scale and shift in disparity.
+    rows = score_batch(torch.cat(preds), data["depth"], data["valid"], output_kind="disparity", depth="zdepth",
+                       angle_bins=())
+    return mean_scores(rows)

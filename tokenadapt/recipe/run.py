@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from tokenadapt.attach import add_calibration_tokens
 from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
 from tokenadapt.models.base import DepthAdapter
+from tokenadapt.recipe.align import fit_scale_shift
 from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.files import atomic_write
 from tokenadapt.recipe.lean import lean_frozen_convs, restore_convs
@@ -40,7 +41,7 @@ from tokenadapt.recipe.loss import masked_loss
 from tokenadapt.recipe.teacher_cache import TeacherCache
 from tokenadapt.tokens import get_calibration_tokens
 
-__all__ = ["TrainingError", "TrainingRun", "fit_scale_shift"]
+__all__ = ["TrainingError", "TrainingRun"]
 
 
 class TrainingError(RuntimeError):
@@ -153,7 +154,8 @@ class TrainingRun:
         # Ground truth in the model's own units: 1/depth, scale-and-shift fitted to the teacher.
         valid = depth > 0
         disparity = torch.where(valid, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
-        return fit_scale_shift(disparity, teacher_pred, valid)
+        scale, shift = fit_scale_shift(disparity, teacher_pred, valid)  # (B,), (B,)
+        return scale[:, None, None] * disparity + shift[:, None, None]
 
     def _teacher_predict(self, images: torch.Tensor) -> torch.Tensor:
         """The frozen model on perspective images ``(B, 3, H, W)`` -> ``(B, H, W)`` float32, no grad."""
@@ -263,14 +265,3 @@ class TrainingRun:
         self.step, self.epoch, self.position = state["step"], state["epoch"], state["position"]
         self.order = self._epoch_order()
         self.history = json.loads(state["history"])
-
-
-def fit_scale_shift(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Per image, ``a·x + b`` least-squares closest to ``y`` on valid pixels. ``(B, H, W)``."""
-    w = valid.to(x.dtype)
-    n = w.sum((1, 2)).clamp_min(1)
-    mx, my = (x * w).sum((1, 2)) / n, (y * w).sum((1, 2)) / n
-    cov = ((x - mx[:, None, None]) * (y - my[:, None, None]) * w).sum((1, 2))
-    var = ((x - mx[:, None, None]) ** 2 * w).sum((1, 2)).clamp_min(1e-12)
-    a = cov / var
-    return a[:, None, None] * x + (my - a * mx)[:, None, None]
