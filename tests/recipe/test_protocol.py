@@ -41,7 +41,7 @@ def test_angles_from_rays_match_the_camera_and_broadcast() -> None:
     camera = Pinhole(5.0, 4.0, 2.0, 1.5, 5, 4)
     v, u = np.mgrid[:4, :5]
     rays = np.stack([(u - 2.0) / 5.0, (v - 1.5) / 4.0, np.ones((4, 5))], -1) * 3.0  # not unit length
-    cos, degrees, ok = pixel_angles(rays=torch.from_numpy(rays), batch=2)
+    _cos, degrees, ok = pixel_angles(rays=torch.from_numpy(rays), batch=2)
     expected = np.degrees(np.arctan(np.hypot((u - 2.0) / 5.0, (v - 1.5) / 4.0)))
     assert degrees.shape == (2, 4, 5) and bool(ok.all())
     np.testing.assert_allclose(degrees[1].numpy(), expected, atol=1e-9)

@@ -128,7 +128,7 @@ def test_lens_past_180_degrees() -> None:
 def test_legacy_protocol_is_ruled_by_the_periphery() -> None:
     # A model exact in inverse ray distance through a 170-degree lens: the sound protocol scores it
     # perfect; the legacy one (z-depth disparity, whole frame) does not.
-    camera, dist, theta, inside = _wide_lens_scene(fov=170.0)
+    camera, dist, _theta, _inside = _wide_lens_scene(fov=170.0)
     pred = 1.0 / dist.clamp_min(1e-9)
     sound = score(pred[0], dist[0], output_kind="disparity", gt_kind="raydist", camera=camera)
     legacy = score(pred[0], dist[0], output_kind="disparity", gt_kind="raydist", camera=camera,
@@ -196,7 +196,7 @@ def test_coverage_share() -> None:
 
 
 def test_comparison_maps_and_settings() -> None:
-    camera, dist, _, inside = _wide_lens_scene(fov=200.0, size=8)
+    camera, dist, _, _inside = _wide_lens_scene(fov=200.0, size=8)
     out = compare(1.0 / dist.clamp_min(1e-9), dist, output_kind="disparity", gt_kind="raydist", camera=camera)
     assert out.depth.shape == out.gt.shape == out.valid.shape == out.angles.shape == (1, 8, 8)
     assert out.settings["depth"] == "raydist" and out.settings["alignment"] == "scale_shift"

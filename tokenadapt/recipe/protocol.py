@@ -31,6 +31,7 @@ non-finite prediction on a valid pixel is an error (a broken model is not scored
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
@@ -158,7 +159,7 @@ def _check_bins(edges: Sequence[float]) -> tuple[float, ...]:
         raise ValueError(f"angle_bins={edges!r}; expected numbers (degrees), e.g. (0, 30, 60, 90, inf)") from err
     if not out:
         return out
-    if len(out) < 2 or out[0] < 0 or any(math.isnan(e) for e in out) or any(b <= a for a, b in zip(out, out[1:])) \
+    if len(out) < 2 or out[0] < 0 or any(math.isnan(e) for e in out) or any(b <= a for a, b in itertools.pairwise(out)) \
             or any(math.isinf(e) for e in out[:-1]):
         raise ValueError(f"angle_bins={list(edges)!r}; expected at least two strictly increasing edges >= 0 degrees "
                          "(only the last may be inf), e.g. (0, 30, 60, 90, inf), or () for no bins")
@@ -176,7 +177,7 @@ def angle_bin_labels(edges: Sequence[float]) -> list[str]:
     def fmt(x: float) -> str:
         return f"{x:g}"
 
-    return [f">{fmt(a)}" if math.isinf(b) else f"{fmt(a)}-{fmt(b)}" for a, b in zip(edges, edges[1:])]
+    return [f">{fmt(a)}" if math.isinf(b) else f"{fmt(a)}-{fmt(b)}" for a, b in itertools.pairwise(edges)]
 
 
 def default_depth(camera: Any, gt_kind: Depth = "zdepth") -> Depth:
