@@ -92,15 +92,38 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     add_config_options(p, TrainConfig)
 
 
+def _angle(text: str) -> float:
+    try:
+        return float(text)  # "inf" too: the last bin's open end
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"angle {text!r}: expected degrees, e.g. 30 or inf") from None
+
+
 def _eval_parser(sub: argparse._SubParsersAction) -> None:
+    from tokenadapt.recipe.align import ALIGNMENTS
+    from tokenadapt.recipe.protocol import DEPTHS, PROTOCOLS
+
     p = sub.add_parser("eval", help="evaluate base vs token files on a depth dataset folder", allow_abbrev=False,
-                       description="Evaluate AbsRel, RMSE, d1-d3 of the base model and of each token file.")
+                       description="Evaluate AbsRel, RMSE and d1-d3 of the base model and of each token file, "
+                       "over the whole frame and by angle from the optical axis.")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
     p.add_argument("--data", required=True, help="dataset folder (images/, depth/, optional masks/, dataset.json)")
     p.add_argument("--tokens", nargs="*", default=None, help="token files to compare with the base model")
     p.add_argument("--out", default=None, help="write results.json, results.md and figures here")
-    p.add_argument("--alignment", choices=["none", "median", "scale_shift"], default=None)
-    p.add_argument("--depth-cap", type=float, default=None)
+    p.add_argument("--depth", choices=DEPTHS, default=None,
+                   help="compare ray distance or z-depth (default: ray distance for a fisheye camera, else z-depth)")
+    p.add_argument("--alignment", choices=ALIGNMENTS, default=None,
+                   help="fitted in the compared depth's inverse (default: scale_shift for relative models, scale "
+                        "for metric ones)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="sound",
+                   help="sound (the above), or legacy-zdisparity: whole-frame fit in z-depth disparity")
+    p.add_argument("--angle-bins", type=_angle, nargs="*", default=None, metavar="DEG",
+                   help="bin edges in degrees from the axis (default: 0 30 60 90 inf; none given: no bins)")
+    p.add_argument("--max-angle", type=float, default=None, help="score only pixels within this angle of the axis")
+    p.add_argument("--no-legacy", dest="legacy", action="store_false", help="leave out the legacy-protocol columns")
+    p.add_argument("--depth-cap", type=float, default=None, help="evaluation cap in metres (default: the dataset's)")
+    p.add_argument("--min-depth", type=float, default=None)
+    p.add_argument("--max-depth", type=float, default=None)
     p.add_argument("--baselines", nargs="*", default=(), choices=["rectify"])
     p.add_argument("--size", type=_size, default=None)
     p.add_argument("--batch-size", type=int, default=1)
@@ -209,9 +232,12 @@ def _trained_digest(adapter: Any, cfg: Any) -> str:
 def _eval(args: argparse.Namespace) -> None:
     from tokenadapt.recipe import evaluate
 
-    report = evaluate(args.model, args.data, tokens=args.tokens, out_dir=args.out, alignment=args.alignment,
-                      depth_cap=args.depth_cap, baselines=tuple(args.baselines), size=args.size,
-                      batch_size=args.batch_size, device=args.device)
+    report = evaluate(args.model, args.data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
+                      alignment=args.alignment, protocol=args.protocol,
+                      angle_bins=None if args.angle_bins is None else tuple(args.angle_bins),
+                      max_angle=args.max_angle, legacy=args.legacy, depth_cap=args.depth_cap,
+                      min_depth=args.min_depth, max_depth=args.max_depth, baselines=tuple(args.baselines),
+                      size=args.size, batch_size=args.batch_size, device=args.device)
     print(report.to_markdown())
 
 

@@ -50,6 +50,16 @@ def test_train_predict_eval_on_a_local_model(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "base" in table and "+tokens" in table
 
+    flags = ["--depth", "zdepth", "--alignment", "scale", "--angle-bins", "0", "20", "inf", "--max-angle", "60",
+             "--no-legacy"]
+    assert main(["eval", "--model", str(model_dir), "--data", str(tmp_path / "data"), *flags]) == 2
+    assert "pass camera=" in capsys.readouterr().err  # angle bins need the dataset's camera; one line, no traceback
+    camera = {"model": "pinhole", "width": 28, "height": 28, "fx": 20.0, "fy": 20.0, "cx": 13.5, "cy": 13.5}
+    write_dataset(tmp_path / "with_camera", n=2, size=(28, 28), meta={"camera": camera})
+    assert main(["eval", "--model", str(model_dir), "--data", str(tmp_path / "with_camera"), *flags]) == 0
+    table = capsys.readouterr().out
+    assert "0-20" in table and ">20" in table and "legacy" not in table.lower()
+
 
 def test_errors_are_reported_without_a_traceback(tmp_path, capsys):
     model_dir = tmp_path / "model"
