@@ -95,7 +95,7 @@ def model_step_seconds(batch, size):
     return timed(step, 1), n_params
 
 
-def main():
+def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=16, help="images per step")
     parser.add_argument("--size", type=int, default=518, help="square image size in pixels")
@@ -108,20 +108,15 @@ def main():
                         help="camera focal rule: 'fill' (no empty border) or 'fit' (a border, so depth is masked)")
     parser.add_argument("--release-memory", action="store_true",
                         help="leave glibc's malloc as it is (each 52 MB batch tensor is then fresh, zeroed pages)")
-    args = parser.parse_args()
-    kept = False if args.release_memory else keep_freed_memory()
-    b, s = args.batch, args.size
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    cv2.setNumThreads(torch.get_num_threads())
-    load_before = os.getloadavg()
+    return parser.parse_args(argv)
 
-    src = Pinhole(419.9 * s / 518, 419.9 * s / 518, (s - 1) / 2, (s - 1) / 2, s, s)  # NYUv2-like
-    cams = sample_fisheye_cameras(b, src, torch.Generator().manual_seed(0), fit=args.fit)  # one per sample
-    gen = torch.Generator().manual_seed(0)
-    images = torch.rand(b, 3, s, s, generator=gen)
-    depth = 1 + torch.rand(b, 1, s, s, generator=gen)
 
+def warp_steps(src, cams, images, depth):
+    """The two implementations of one synthesis + undo step, on the same maps.
+
+    Returns:
+        ``(torch_grids, torch_step, cv2_step, all_valid)``.
+    """
     def torch_grids():
         return WarpGrid(src, cams), WarpGrid(cams, src)
 
@@ -143,7 +138,7 @@ def main():
 
     def cv2_step():
         lin, rep = cv2.INTER_LINEAR, cv2.BORDER_REPLICATE
-        for i in range(b):
+        for i in range(len(images_np)):
             cv2.remap(images_np[i], *maps_f[i], lin, borderMode=rep)
             if all_valid[i]:  # the same shortcut WarpGrid.apply takes: nothing to mask
                 cv2.remap(depth_np[i], *maps_b[i], lin, borderMode=rep)
@@ -151,6 +146,25 @@ def main():
             num = cv2.remap(depth_np[i] * valid_np[i], *maps_b[i], lin, borderMode=rep)
             den = cv2.remap(valid_np[i], *maps_b[i], lin, borderMode=rep)
             np.divide(num, den, out=np.zeros_like(num), where=den > 1e-4)
+
+    return torch_grids, torch_step, cv2_step, all_valid
+
+
+def main():
+    args = parse_args()
+    kept = False if args.release_memory else keep_freed_memory()
+    b, s = args.batch, args.size
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cv2.setNumThreads(torch.get_num_threads())
+    load_before = os.getloadavg()
+
+    src = Pinhole(419.9 * s / 518, 419.9 * s / 518, (s - 1) / 2, (s - 1) / 2, s, s)  # NYUv2-like
+    cams = sample_fisheye_cameras(b, src, torch.Generator().manual_seed(0), fit=args.fit)  # one per sample
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(b, 3, s, s, generator=gen)
+    depth = 1 + torch.rand(b, 1, s, s, generator=gen)
+    torch_grids, torch_step, cv2_step, all_valid = warp_steps(src, cams, images, depth)
 
     med, rounds = interleaved({"torch": torch_step, "cv2": cv2_step}, args.repeats)
     t_torch, t_cv2 = med["torch"], med["cv2"]

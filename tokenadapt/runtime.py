@@ -7,10 +7,7 @@ comes from ``malloc`` and goes back with ``free``. glibc serves blocks over its 
 are larger) costs the kernel a page fault and a zeroed page per 4 KiB on first touch. Told to keep
 freed memory in its heap, malloc hands the same pages back the next step. This is what PyTorch's
 CPU performance guides get by preloading jemalloc or tcmalloc; ``mallopt`` gets it without a
-preload. Measured on the project's 2-core dev box in alternating fresh processes
-(``benchmarks/malloc.py``, see ``benchmarks/RESULTS.md``): a DA-V2-Small token training step at
-518 x 518 ran 1.08x faster, fisheye synthesis + undo of a batch of 16 1.35x faster (0.91x a
-``cv2.remap`` loop instead of 1.21x).
+preload. ``benchmarks/malloc.py`` measures what it buys (results in ``benchmarks/RESULTS.md``).
 
 The cost: the process keeps its peak heap size until it exits, instead of returning memory between
 steps. For a training or evaluation process, which reaches that peak every step anyway, that is

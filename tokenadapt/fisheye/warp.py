@@ -181,8 +181,8 @@ class WarpGrid:
 
 
 def all_true(mask: torch.Tensor) -> bool:
-    """``bool(mask.all())`` for a bool tensor, ~15x faster on CPU: ``Tensor.all`` on bool is not vectorized
-    there (1 ms for a batch of 16 masks at 518 x 518), a byte-wise minimum is."""
+    """``bool(mask.all())`` for a bool tensor, faster on CPU: ``Tensor.all`` on bool is not vectorized
+    there, a byte-wise minimum is."""
     return mask.numel() == 0 or bool(mask.view(torch.uint8).amin())
 
 

@@ -2,8 +2,8 @@
 
 Autograd's convolution formula saves the input for the weight gradient even when the weight is
 frozen. In a token step every convolution after the first block (the DPT neck and head) is frozen
-but sits on the gradient path to the tokens, so it saves its input for nothing: 324 MiB of the
-851 MiB a DA-V2-Small step at 518 x 518, batch 2 keeps for backward (``benchmarks/train_cost.py``).
+but sits on the gradient path to the tokens, so it saves its input for nothing (a large share of
+what a DPT-style step keeps for backward; ``benchmarks/train_cost.py`` measures it).
 ``_FrozenConv`` saves the weight only; its backward is the adjoint convolution, which gives the
 same input gradient without reading the input.
 

@@ -194,7 +194,7 @@ class TrainingRun:
         if self.cfg.method == "finetune":
             self.model.train()
         # Free last step's gradients before the forward: fine-tuning would otherwise hold a
-        # second copy of the weights' size through it (+5% peak memory, benchmarks/train_cost.py).
+        # second copy of the weights' size through it (peak memory; benchmarks/train_cost.py).
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.loss(batch)
         loss.backward()

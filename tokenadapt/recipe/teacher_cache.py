@@ -5,8 +5,8 @@ on the fisheye camera drawn for the step, nor on the tokens. So when the same im
 next epoch), its teacher forward can be skipped. Keys are a hash of the image's bytes, so the cache
 is right by construction under any augmentation: an image that changed is a different key (a miss).
 
-A teacher forward is ~a quarter to a third of a token step (``benchmarks/train_cost.py``, "phases"); the cache
-saves it from the second epoch on, at ``H * W * 4`` bytes per image (1 MiB at 518 x 518), bounded by
+A teacher forward is a sizeable share of a token step (``benchmarks/train_cost.py`` measures it); the
+cache saves it from the second epoch on, at ``H * W * 4`` bytes per image (1 MiB at 518 x 518), bounded by
 ``max_bytes`` with least-recently-used eviction. Misses of a batch run through the teacher together.
 A prediction computed in a smaller (misses-only) batch can differ from the full batch's in the last
 float bits, so runs with the cache are reproducible run to run but not bit-identical to runs without.
