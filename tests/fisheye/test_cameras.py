@@ -14,6 +14,8 @@ FACTORIES = {
     "kannala_brandt": lambda: KannalaBrandt(90.0, 92.0, 99.5, 79.5, -0.05, 0.01, -0.002, 0.0003, 200, 160),
     "unified": lambda: UnifiedCamera(150.0, 152.0, 99.5, 79.5, 0.9, 200, 160),
     "unified_xi_gt_1": lambda: UnifiedCamera(250.0, 250.0, 99.5, 79.5, 1.6, 200, 160),
+    "unified_mei": lambda: UnifiedCamera(150.0, 152.0, 99.5, 79.5, 0.9, 200, 160, k1=0.05, k2=-0.01, p1=1e-3,
+                                         p2=-5e-4),
 }
 NAMES = list(FACTORIES)
 
