@@ -34,8 +34,11 @@ def turning_s(k1: torch.Tensor, k2: torch.Tensor, k3: torch.Tensor) -> torch.Ten
     In :math:`t = 1/s` the derivative is the monic cubic :math:`t^3 + 3 k_1 t^2 + 5 k_2 t + 7 k_3`, whose
     companion matrix is always defined; the smallest ``s`` is the largest positive real ``t``.
 
-    >>> float(turning_s(torch.tensor(-1 / 3), torch.tensor(0.0), torch.tensor(0.0)))  # 1 - s = 0
+    >>> k1, zero = torch.tensor(-1 / 3, dtype=torch.float64), torch.tensor(0.0)
+    >>> round(float(turning_s(k1, zero, zero)), 12)  # 1 + 3 k1 s = 1 - s = 0
     1.0
+    >>> turning_s(zero, zero, zero)
+    tensor(inf, dtype=torch.float64)
     """
     k = torch.stack(torch.broadcast_tensors(k1, k2, k3), -1).detach().to(torch.float64).cpu()
     comp = torch.zeros(k.shape[:-1] + (3, 3), dtype=torch.float64)

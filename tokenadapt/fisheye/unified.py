@@ -57,8 +57,9 @@ class UnifiedCamera(Camera):
     >>> bent = UnifiedCamera(100.0, 100.0, 50.0, 50.0, 1.0, 101, 101, k1=0.1)
     >>> bent.project(torch.tensor([1.0, 0.0, 0.0]))[0]  # m_x = 1, times 1 + 0.1 * 1^2
     tensor([160.,  50.])
-    >>> bent.unproject(torch.tensor([160.0, 50.0]))[0]
-    tensor([1., 0., 0.])
+    >>> rays, valid = bent.unproject(torch.tensor([160.0, 50.0]))  # iteratively
+    >>> torch.allclose(rays, torch.tensor([1.0, 0.0, 0.0]), atol=1e-7), bool(valid)
+    (True, True)
     """
 
     param_names = ("fx", "fy", "cx", "cy", "xi", "k1", "k2", "p1", "p2")
