@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tokenadapt.fisheye import KannalaBrandt, Pinhole, UnifiedCamera, pixel_grid, pixel_rays
+from tokenadapt.fisheye import BrownConrady, KannalaBrandt, Pinhole, UnifiedCamera, pixel_grid, pixel_rays
 
 FACTORIES = {
     "pinhole": lambda: Pinhole(300.0, 310.0, 100.3, 80.7, 200, 160),
@@ -16,6 +16,8 @@ FACTORIES = {
     "unified_xi_gt_1": lambda: UnifiedCamera(250.0, 250.0, 99.5, 79.5, 1.6, 200, 160),
     "unified_mei": lambda: UnifiedCamera(150.0, 152.0, 99.5, 79.5, 0.9, 200, 160, k1=0.05, k2=-0.01, p1=1e-3,
                                          p2=-5e-4),
+    "brown_conrady": lambda: BrownConrady(300.0, 310.0, 100.3, 80.7, 200, 160, k1=0.02, k2=0.001, k3=0.0,
+                                          p1=1e-3, p2=-2e-3),
 }
 NAMES = list(FACTORIES)
 
@@ -128,3 +130,42 @@ def test_unified_special_cases():
     assert wide.unproject(torch.tensor([[50.0, 0.0], [60.0, 0.0]]))[1].tolist() == [True, False]
     assert wide.project(torch.tensor([[1.0, 0.0, -0.4], [1.0, 0.0, -0.7]]))[1].tolist() == [True, False]
     assert abs(float(UnifiedCamera.from_fov(180.0, 64, 64).fov_deg()) - 180.0) < 1e-3
+
+
+BROWN_CASES = [  # (fx, fy, cx, cy, k1, k2, p1, p2, k3): barrel, pincushion, radial only
+    (300.0, 310.0, 100.3, 80.7, -0.2, 0.05, 1e-3, -2e-3, -0.01),
+    (500.0, 500.0, 320.0, 240.0, 0.1, 0.02, -5e-4, 1e-3, 0.0),
+    (400.0, 400.0, 319.5, 239.5, -0.05, 0.0, 0.0, 0.0, 0.0),
+]
+
+
+@pytest.mark.parametrize("case", BROWN_CASES)
+def test_brown_conrady_matches_cv2(case):
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = case
+    cam = BrownConrady(*[torch.tensor(v, dtype=torch.float64) for v in (fx, fy, cx, cy)], 640, 480,
+                       **{n: torch.tensor(v, dtype=torch.float64) for n, v in
+                          dict(k1=k1, k2=k2, k3=k3, p1=p1, p2=p2).items()})
+    K, D = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.array([k1, k2, p1, p2, k3])
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (300, 3)) + [0, 0, 1.5]
+    expected = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0][:, 0]
+    pixels, valid = cam.project(torch.from_numpy(pts))
+    assert valid.all()
+    np.testing.assert_allclose(pixels.numpy(), expected, atol=1e-6, rtol=0)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    normalized = cv2.undistortPoints(expected[:, None], K, D, criteria=crit)[:, 0]
+    rays, ok = cam.unproject(torch.from_numpy(expected))
+    assert ok.all()
+    np.testing.assert_allclose((rays[:, :2] / rays[:, 2:]).numpy() * fx, normalized * fx, atol=1e-6, rtol=0)
+    assert cam.radial == (p1 == p2 == 0)
+
+
+def test_brown_conrady_validity_and_pinhole_case():
+    cam = BrownConrady(100.0, 100.0, 0.0, 0.0, 10, 10, k1=-1 / 3).to(dtype=torch.float64)  # turns at r = 1
+    assert cam.project(torch.tensor([[0.9, 0.0, 1.0], [1.1, 0.0, 1.0], [0.1, 0.0, -1.0]],
+                                    dtype=torch.float64))[1].tolist() == [True, False, False]
+    assert cam.unproject(torch.tensor([[66.0, 0.0], [67.5, 0.0]], dtype=torch.float64))[1].tolist() == [True, False]
+    pts = torch.tensor([[0.3, -0.2, 1.0], [1.0, 2.0, 3.0]])
+    torch.testing.assert_close(BrownConrady(100.0, 90.0, 5.0, 4.0, 10, 10).project(pts)[0],
+                               Pinhole(100.0, 90.0, 5.0, 4.0, 10, 10).project(pts)[0])
+    with pytest.raises(ValueError, match="k3"):
+        BrownConrady(1.0, 1.0, 0.0, 0.0, 10, 10, k3=float("inf"))

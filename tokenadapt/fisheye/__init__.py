@@ -30,3 +30,7 @@ __all__ = [
     "warp_grid",
     "zdepth_to_raydist",
 ]
+
+from tokenadapt.fisheye.brown_conrady import BrownConrady  # noqa: E402
+
+__all__ += ["BrownConrady"]
