@@ -34,3 +34,7 @@ __all__ = [
 from tokenadapt.fisheye.brown_conrady import BrownConrady  # noqa: E402
 
 __all__ += ["BrownConrady"]
+
+from tokenadapt.fisheye.camera_io import read_camera, read_colmap_cameras, write_camera  # noqa: E402
+
+__all__ += ["read_camera", "read_colmap_cameras", "write_camera"]
