@@ -30,7 +30,9 @@ with ``depth/seq1/000.npy``). Ground truth has the image's height and width and 
     }
 
 The camera is needed only to turn ray distance into z-depth and for the ``rectify`` baseline;
-prediction never needs it. ``model`` is ``"kannala_brandt"`` or ``"pinhole"``.
+prediction never needs it. ``model`` is ``"kannala_brandt"``, ``"pinhole"``, ``"unified"`` (with
+optional ``xi``, ``k1, k2, p1, p2``) or ``"brown_conrady"`` (``k1, k2, k3, p1, p2``);
+:func:`camera_to_dict` writes one from a camera.
 
 Training image folder
 ---------------------
@@ -61,6 +63,7 @@ __all__ = [
     "ImageFolder",
     "as_image_dataset",
     "camera_from_dict",
+    "camera_to_dict",
     "load_depth",
     "load_image",
     "resize_crop",
@@ -362,7 +365,19 @@ def as_image_dataset(
     raise TypeError(f"expected an image folder path or a torch Dataset, got {type(source).__name__}")
 
 
-_CAMERA_MODELS = {"kannala_brandt": "KannalaBrandt", "pinhole": "Pinhole", "unified": "UnifiedCamera"}
+_CAMERA_MODELS = {"brown_conrady": "BrownConrady", "kannala_brandt": "KannalaBrandt", "pinhole": "Pinhole",
+                  "unified": "UnifiedCamera"}
+
+
+def camera_to_dict(camera: Any) -> dict[str, Any]:
+    """dataset.json's ``"camera"`` entry for an unbatched ``tokenadapt.fisheye`` camera (inverse of
+    :func:`camera_from_dict`)."""
+    models = {cls: model for model, cls in _CAMERA_MODELS.items()}
+    model = models.get(type(camera).__name__)
+    if model is None or camera.batch_shape:
+        raise ValueError(f"{camera!r}: expected one camera of the models {sorted(_CAMERA_MODELS)}")
+    return {"model": model, "width": camera.width, "height": camera.height,
+            **{n: float(t) for n, t in camera.params().items()}}
 
 
 def camera_from_dict(spec: dict[str, Any], *, height: int | None = None, width: int | None = None) -> Any:
