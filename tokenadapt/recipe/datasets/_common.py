@@ -58,7 +58,8 @@ class Geometry:
         return image if self.identity else resize_crop(image, self.size)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
-        """``(H, W)`` to ``(h, w)`` by the nearest source pixel of each output pixel centre."""
+        """``(H, W)`` to ``(h, w)`` by the source pixel nearest each output pixel centre (ties, as in an exact
+        2:1 reduction, go to the even index)."""
         self._check(depth.shape, "depth map")
         if self.identity:
             return depth
