@@ -66,7 +66,7 @@ def test_meta_camera_and_size(root):
     cam = camera_from_dict(data.meta.camera, height=KITTI_SIZE, width=KITTI_SIZE)
     assert isinstance(cam, UnifiedCamera) and data.meta.depth_kind == "raydist"
     assert float(cam.p1) == pytest.approx(MEI["p1"])
-    half = load_dataset("kitti360", root, sequence=SEQUENCE, size="35x35")
+    half = load_dataset("kitti360", root, sequence=SEQUENCE, resize="35x35")
     assert float(half.camera.fx) == pytest.approx(MEI["gamma1"] / 2)
     assert float(half.camera.cx) == pytest.approx((MEI["u0"] + 0.5) / 2 - 0.5)
     item = half[0]

@@ -88,3 +88,16 @@ def test_registry():
         load_dataset("waymo", ".")
     with pytest.raises(ValueError, match="'kitti360' is already registered"):
         register_dataset("kitti360", dict, ())
+
+
+def test_camera_dict_round_trip_for_the_new_models():
+    from tokenadapt.fisheye import UnifiedCamera
+    from tokenadapt.recipe.data import camera_from_dict, camera_to_dict
+
+    for cam in (BrownConrady(60.0, 61.0, 39.5, 29.5, 80, 60, k1=-0.15, k3=0.01, p2=1e-3),
+                UnifiedCamera(60.0, 61.0, 39.5, 29.5, 2.2, 80, 60, k1=0.02, k2=1.6, p1=4e-4)):
+        back = camera_from_dict(camera_to_dict(cam), height=60, width=80)
+        assert type(back) is type(cam)
+        assert {n: float(v) for n, v in back.params().items()} == {n: float(v) for n, v in cam.params().items()}
+    with pytest.raises(ValueError, match="expected one camera of the models"):
+        camera_to_dict(BrownConrady(torch.ones(2), 1.0, 0.0, 0.0, 4, 4))

@@ -44,7 +44,7 @@ def test_scene_folder_test_images_and_nerfstudio_camera(tree):
 
 def test_size_resizes_depth_by_nearest_and_moves_the_camera(tree):
     root, depths = tree
-    data = load_dataset("scannetpp", root, scenes=SCENES[0], size="22x22")  # 44x66 -> 22x33 -> crop 22x22
+    data = load_dataset("scannetpp", root, scenes=SCENES[0], resize="22x22")  # 44x66 -> 22x33 -> crop 22x22
     item = data[0]
     assert item["image"].shape == (3, 22, 22) and item["depth"].shape == (22, 22)
     full = depths[item["stem"]]
@@ -72,7 +72,7 @@ def test_depth_root_and_raydist(tree, tmp_path):
 
 def test_evaluates_end_to_end(tree, adapter):
     root, _ = tree
-    data = load_dataset("scannetpp", root, scenes=SCENES[0], size="28x28")
+    data = load_dataset("scannetpp", root, scenes=SCENES[0], resize="28x28")
     report = evaluate(adapter, data, size=(28, 28))
     mean = report.variants["base"]["mean"]
     assert mean["images"] == 3 and np.isfinite(mean["abs_rel"])

@@ -124,14 +124,14 @@ class Kitti360(EvalDataset):
         camera: ``"image_02"`` (left fisheye) or ``"image_03"`` (right).
         frames: ``"start:stop[:step]"`` in frame numbers, a list of frames, or ``None`` (every image
             that has a scan).
-        size: output ``(h, w)`` (images resized to cover it and centre-cropped, the camera with them;
+        resize: output ``(h, w)`` (images resized to cover it and centre-cropped, the camera with them;
             ground truth projected at the output size); ``None`` = the images as stored (1400x1400).
         depth_kind: ``"raydist"`` (default) or ``"zdepth"``.
         tangential: apply the calibration's ``p1, p2`` (False: as the toolkit's ``cam2image``).
     """
 
     def __init__(self, root: str | os.PathLike[str], sequence: Any, *, camera: str = "image_02",
-                 frames: Any = None, size: Any = None, depth_kind: Literal["raydist", "zdepth"] = "raydist",
+                 frames: Any = None, resize: Any = None, depth_kind: Literal["raydist", "zdepth"] = "raydist",
                  tangential: bool = True) -> None:
         camera = f"image_{int(camera):02d}" if str(camera).isdigit() else str(camera)
         if camera not in CAMERAS:
@@ -159,7 +159,7 @@ class Kitti360(EvalDataset):
                              f"{available[0]}..{available[-1]} of {self.sequence}")
         self.image_files = [images / f"{f:010d}.png" for f in self.frames]
         self.scan_files = [scans / f"{f:010d}.bin" for f in self.frames]
-        self.geometry = Geometry(intrinsics.height, intrinsics.width, parse_size(size))
+        self.geometry = Geometry(intrinsics.height, intrinsics.width, parse_size(resize))
         self.camera = self.geometry.camera(intrinsics)
         self.stems = [f"{self.sequence}/{camera}/{f:010d}" for f in self.frames]
         self.meta = DatasetMeta(depth_kind=depth_kind, camera=camera_to_dict(self.camera))
@@ -178,7 +178,7 @@ OPTIONS = (
     DatasetOption("sequence", str, None, "sequence folder (2013_05_28_drive_0000_sync) or number", required=True),
     DatasetOption("camera", str, "image_02", "fisheye camera", choices=CAMERAS),
     DatasetOption("frames", str, None, "frames 'start:stop[:step]' (frame numbers); default: all with a scan"),
-    DatasetOption("size", str, None, "output HxW, e.g. 700x700 (the paper's test size); default: as stored"),
+    DatasetOption("resize", str, None, "output HxW, e.g. 700x700 (the paper's test size); default: as stored"),
     DatasetOption("depth_kind", str, "raydist", "ground truth stored as", choices=("raydist", "zdepth")),
     DatasetOption("tangential", bool, True, "apply the calibration's p1, p2 (the toolkit's cam2image does not)"),
 )

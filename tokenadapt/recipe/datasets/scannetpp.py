@@ -57,7 +57,7 @@ class ScanNetPP(EvalDataset):
         split: the name of a ``splits/<split>.txt`` file listing them.
         images: which of ``train_test_lists.json`` to read: ``"all"``, ``"train"`` or ``"test"``.
         depth_root: where the rendered ``<scene>/dslr/render_depth/`` folders are; ``None`` = ``data/``.
-        size: output ``(h, w)`` (resize to cover, centre-crop; camera and depth follow); ``None`` = as stored.
+        resize: output ``(h, w)`` (resize to cover, centre-crop; camera and depth follow); ``None`` = as stored.
         depth_kind: how to read the rendered maps, ``"zdepth"`` or ``"raydist"``.
         camera_source: ``"colmap"`` (``dslr/colmap/cameras.txt``) or ``"nerfstudio"``.
         masks: score only pixels the anonymization masks keep (where a mask file exists).
@@ -65,7 +65,7 @@ class ScanNetPP(EvalDataset):
 
     def __init__(self, root: str | os.PathLike[str], *, scenes: Any = None, split: str | None = None,
                  images: Literal["all", "train", "test"] = "all", depth_root: str | os.PathLike[str] | None = None,
-                 size: Any = None, depth_kind: Literal["zdepth", "raydist"] = "zdepth",
+                 resize: Any = None, depth_kind: Literal["zdepth", "raydist"] = "zdepth",
                  camera_source: Literal["colmap", "nerfstudio"] = "colmap", masks: bool = True) -> None:
         if images not in ("all", "train", "test"):
             raise ValueError(f"images={images!r}; expected 'all', 'train' or 'test'")
@@ -98,7 +98,7 @@ class ScanNetPP(EvalDataset):
                 self.stems.append(f"{scene}/{stem}")
         if not self.stems or camera is None:
             raise FileNotFoundError(f"no DSLR images listed for scenes {scene_ids} (images={images!r})")
-        self.geometry = Geometry(camera.height, camera.width, parse_size(size))
+        self.geometry = Geometry(camera.height, camera.width, parse_size(resize))
         self.camera = self.geometry.camera(camera)
         self.meta = DatasetMeta(depth_kind=depth_kind, camera=camera_to_dict(self.camera), depth_cap=20.0)
 
@@ -146,7 +146,7 @@ OPTIONS = (
     DatasetOption("split", str, None, "a splits/<name>.txt file listing the scenes, e.g. nvs_sem_val"),
     DatasetOption("images", str, "all", "images of train_test_lists.json", choices=("all", "train", "test")),
     DatasetOption("depth_root", str, None, "render.yml's output_dir; default: <root>/data"),
-    DatasetOption("size", str, None, "output HxW, e.g. 462x616 (the paper's test size); default: as stored"),
+    DatasetOption("resize", str, None, "output HxW, e.g. 462x616 (the paper's test size); default: as stored"),
     DatasetOption("depth_kind", str, "zdepth", "what the rendered maps hold", choices=("zdepth", "raydist")),
     DatasetOption("camera_source", str, "colmap", "calibration file", choices=("colmap", "nerfstudio")),
     DatasetOption("masks", bool, True, "score only pixels the anonymization masks keep"),
