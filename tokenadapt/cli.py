@@ -77,6 +77,45 @@ def config_from_args(args: argparse.Namespace, config: type[Any]) -> Any:
     return config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
+def add_dataset_options(parser: argparse.ArgumentParser, purpose: str, skip: tuple[str, ...] = ()) -> None:
+    """``--dataset NAME --root DIR`` and one flag per option of the readers of `purpose`."""
+    from tokenadapt.recipe.datasets import dataset_names, dataset_options
+
+    names = dataset_names(purpose)
+    group = parser.add_argument_group("dataset readers (--dataset NAME --root DIR, the owners' layouts)")
+    group.add_argument("--dataset", choices=names, default=None, help="read a dataset as its owner ships it")
+    group.add_argument("--root", default=None, help="the dataset's root folder (with --dataset)")
+    owners: dict[str, tuple[Any, list[str]]] = {}
+    for name in names:
+        for o in dataset_options(name):
+            if o.name not in skip:
+                owners.setdefault(o.name, (o, []))[1].append(f"{name}: {o.default}")
+    for opt_name, (o, defaults) in owners.items():
+        kwargs: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if o.type is bool else {
+            "type": o.type, "metavar": opt_name.upper()}
+        if o.choices:
+            kwargs["choices"] = list(o.choices)
+            kwargs.pop("metavar", None)
+        group.add_argument("--" + opt_name.replace("_", "-"), dest=f"dataset_{opt_name}", default=None,
+                           help=f"{o.help} (default {', '.join(defaults)})", **kwargs)
+
+
+def dataset_from_args(args: argparse.Namespace, **fixed: Any) -> Any:
+    """The dataset `add_dataset_options`'s flags name; options the reader does not take are refused."""
+    from tokenadapt.recipe.datasets import dataset_options, load_dataset
+
+    known = {o.name for o in dataset_options(args.dataset)}
+    given = {k.removeprefix("dataset_"): v for k, v in vars(args).items()
+             if k.startswith("dataset_") and v is not None}
+    foreign = sorted(set(given) - known)
+    if foreign:
+        flags = ", ".join("--" + f.replace("_", "-") for f in foreign)
+        raise ValueError(f"--dataset {args.dataset} does not take {flags}; its options: {sorted(known)}")
+    if args.root is None:
+        raise ValueError(f"--dataset {args.dataset} needs --root, the folder the dataset was downloaded to")
+    return load_dataset(args.dataset, args.root, **given, **fixed)
+
+
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     from tokenadapt.recipe.config import TrainConfig
 
@@ -84,12 +123,13 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
                        description="Train calibration tokens: teacher = the model on perspective images (tokens off), "
                        "student = the model with tokens on synthetic fisheye images, loss after undoing the warp (Eq. 3).")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder (save_pretrained layout)")
-    p.add_argument("--data", required=True, help="folder of perspective images (searched recursively, jpg/png)")
+    p.add_argument("--data", default=None, help="folder of perspective images (searched recursively, jpg/png)")
     p.add_argument("--out", required=True, help="run folder: checkpoint, log.jsonl, loss.png, tokens.safetensors")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--strict", action="store_true", help="fail on an unreadable image instead of skipping it")
     add_config_options(p, TrainConfig)
+    add_dataset_options(p, "train", skip=("size",))
 
 
 def _angle(text: str) -> float:
@@ -107,7 +147,7 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
                        description="Evaluate AbsRel, RMSE and d1-d3 of the base model and of each token file, "
                        "over the whole frame and by angle from the optical axis.")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
-    p.add_argument("--data", required=True, help="dataset folder (images/, depth/, optional masks/, dataset.json)")
+    p.add_argument("--data", default=None, help="dataset folder (images/, depth/, optional masks/, dataset.json)")
     p.add_argument("--tokens", nargs="*", default=None, help="token files to compare with the base model")
     p.add_argument("--out", default=None, help="write results.json, results.md and figures here")
     p.add_argument("--depth", choices=DEPTHS, default=None,
@@ -128,6 +168,7 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=_size, default=None)
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--device", default=None)
+    add_dataset_options(p, "eval")
 
 
 def _predict_parser(sub: argparse._SubParsersAction) -> None:
@@ -185,15 +226,22 @@ def _train(args: argparse.Namespace) -> None:
             torch.cuda.set_device(device)
     try:
         cfg = config_from_args(args, TrainConfig)  # every option checked before the model loads
+        _one_source(args)
+        if args.dataset is not None:
+            data = dataset_from_args(args, size=cfg.size)
+            fov = getattr(data, "source_fov", None)
+            if fov is not None and (args.dataset_camera is not None or args.dataset_fov_deg is not None):
+                cfg = dataclasses.replace(cfg, source_fov=float(fov))  # the images' own field of view
+        else:
+            data = ImageFolder(args.data, cfg.size, crop="center", strict=args.strict)
         if distributed and dist.get_rank() != 0:
             _quiet_progress_bars()
         adapter = load_depth_model(args.model, device=device)
-        data = ImageFolder(args.data, cfg.size, crop="center", strict=args.strict)
         rank = dist.get_rank() if distributed else 0
         result = train_tokens(adapter, data, args.out, cfg, resume=args.resume, progress=rank == 0)
         summary = {"steps": result.steps, "tokens": str(result.tokens_path or ""),
                    "model": str(result.model_path or ""), "interrupted": result.interrupted,
-                   "skipped_images": len(data.skipped), "trained_sha256": _trained_digest(adapter, cfg)}
+                   "skipped_images": len(getattr(data, "skipped", ())), "trained_sha256": _trained_digest(adapter, cfg)}
         if rank == 0:  # one summary on the console; the other ranks leave theirs beside the run
             print(json.dumps(summary))
         else:
@@ -203,6 +251,11 @@ def _train(args: argparse.Namespace) -> None:
     finally:
         if distributed:
             dist.destroy_process_group()
+
+
+def _one_source(args: argparse.Namespace) -> None:
+    if (args.data is None) == (args.dataset is None):
+        raise ValueError("give either --data FOLDER or --dataset NAME --root DIR (one of them)")
 
 
 def _quiet_progress_bars() -> None:
@@ -232,7 +285,9 @@ def _trained_digest(adapter: Any, cfg: Any) -> str:
 def _eval(args: argparse.Namespace) -> None:
     from tokenadapt.recipe import evaluate
 
-    report = evaluate(args.model, args.data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
+    _one_source(args)
+    data = dataset_from_args(args) if args.dataset is not None else args.data
+    report = evaluate(args.model, data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
                       alignment=args.alignment, protocol=args.protocol,
                       angle_bins=None if args.angle_bins is None else tuple(args.angle_bins),
                       max_angle=args.max_angle, legacy=args.legacy, depth_cap=args.depth_cap,

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from tokenadapt.fisheye import (BrownConrady, KannalaBrandt, Pinhole, UnifiedCamera, read_camera,
-                                read_colmap_cameras, write_camera)
+from tokenadapt.fisheye import (
+    BrownConrady,
+    KannalaBrandt,
+    Pinhole,
+    UnifiedCamera,
+    read_camera,
+    read_colmap_cameras,
+    write_camera,
+)
 from tokenadapt.fisheye.camera_io import COLMAP_MODELS, parse_opencv_yaml
 
 # The layout of KITTI-360's calibration/image_02.yaml (OpenCV FileStorage, camodocal's CataCamera keys).

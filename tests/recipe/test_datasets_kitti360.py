@@ -86,9 +86,10 @@ def test_toolkit_projection_without_tangential_terms(root):
 
 def test_evaluates_end_to_end(root, adapter):
     data = load_dataset("kitti360", root, sequence=SEQUENCE, frames="0:2")
-    for space in ("zdepth", "native"):  # ray distance scored as z-depth (through the MEI camera) and as stored
-        mean = evaluate(adapter, data, size=(28, 28), depth_space=space).variants["base"]["mean"]
+    for depth in ("zdepth", "raydist"):  # ray distance scored as z-depth (through the MEI camera) and as stored
+        mean = evaluate(adapter, data, size=(28, 28), depth=depth).variants["base"]["mean"]
         assert mean["images"] == 2 and np.isfinite(mean["abs_rel"])
+        assert ">90" in mean["bins"]  # a KITTI-360 fisheye sees past 90 degrees: binned there too
 
 
 def test_layout_errors(root, tmp_path):

@@ -247,7 +247,7 @@ def _from_colmap_line(line: str, where: str) -> tuple[int, Camera]:
 
 def _build(model: str, p: dict[str, float], width: int, height: int) -> Camera:
     """The camera of a COLMAP / nerfstudio model from its (OpenCV-convention) parameters; missing ones are 0."""
-    get = lambda *names: _f64([p.get(n, 0.0) for n in names])  # noqa: E731
+    get = lambda *names: _f64([p.get(n, 0.0) for n in names])
     if model in ("SIMPLE_PINHOLE", "PINHOLE"):
         return Pinhole(*get("fx", "fy", "cx", "cy"), width, height)
     if model == "OPENCV_FISHEYE":

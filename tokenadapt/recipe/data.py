@@ -74,7 +74,7 @@ DEPTH_EXTENSIONS: tuple[str, ...] = (".npy", ".npz", ".png")
 DepthKind = Literal["zdepth", "raydist"]
 
 
-def _pil() -> Any:
+def require_pil() -> Any:
     try:
         from PIL import Image
     except ImportError as err:  # pragma: no cover - exercised only without the extra
@@ -84,7 +84,7 @@ def _pil() -> Any:
 
 def load_image(path: str | os.PathLike[str]) -> torch.Tensor:
     """Read an image file as an RGB tensor ``(3, H, W)``, float32 in ``[0, 1]``."""
-    image = _pil().open(path)
+    image = require_pil().open(path)
     image.load()
     array = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0  # (H, W, 3)
     return torch.from_numpy(array).permute(2, 0, 1).contiguous()
@@ -106,7 +106,7 @@ def load_depth(path: str | os.PathLike[str], *, png_depth_scale: float = 1000.0)
             else:
                 raise ValueError(f"{path} holds arrays {names}; expected one named 'depth' or a single array")
     elif suffix == ".png":
-        raw = np.asarray(_pil().open(path))
+        raw = np.asarray(require_pil().open(path))
         if raw.dtype not in (np.uint16, np.int32, np.uint8):
             raise ValueError(f"{path} is a {raw.dtype} PNG; expected 16-bit integer depth")
         depth = raw.astype(np.float32) / float(png_depth_scale)
@@ -147,7 +147,7 @@ class DatasetMeta:
         return cls(**data)
 
 
-def _list_files(root: Path, extensions: tuple[str, ...]) -> list[Path]:
+def list_files(root: Path, extensions: tuple[str, ...]) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in extensions)
 
 
@@ -171,7 +171,7 @@ class DepthDataset(Dataset):
             )
         meta_file = self.root / "dataset.json"
         self.meta = DatasetMeta.from_dict(json.loads(meta_file.read_text())) if meta_file.is_file() else DatasetMeta()
-        self.images = _list_files(images_dir, IMAGE_EXTENSIONS)
+        self.images = list_files(images_dir, IMAGE_EXTENSIONS)
         if not self.images:
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {images_dir}")
         self.stems = [p.relative_to(images_dir).with_suffix("").as_posix() for p in self.images]
@@ -206,7 +206,7 @@ class DepthDataset(Dataset):
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         mask = torch.ones(depth.shape, dtype=torch.bool)
         if self.masks[index] is not None:
-            mask_array = np.asarray(_pil().open(self.masks[index]))
+            mask_array = np.asarray(require_pil().open(self.masks[index]))
             mask_array = mask_array[..., 0] if mask_array.ndim == 3 else mask_array
             if mask_array.shape != depth.shape:
                 raise ValueError(f"{self.masks[index]} is {mask_array.shape}, expected the image's {depth.shape}")
@@ -278,10 +278,10 @@ class ImageFolder(Dataset):
         self.strict = strict
         if not self.root.is_dir():
             raise FileNotFoundError(f"image folder {str(self.root)!r} does not exist or is not a folder")
-        found = _list_files(self.root, IMAGE_EXTENSIONS)
+        found = list_files(self.root, IMAGE_EXTENSIONS)
         self.files: list[Path] = []
         self.skipped: list[tuple[Path, str]] = []
-        image_module = _pil()
+        image_module = require_pil()
         for path in found:
             try:
                 with image_module.open(path) as image:  # header only: cheap

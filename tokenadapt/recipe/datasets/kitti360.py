@@ -38,8 +38,8 @@ import torch
 
 from tokenadapt.fisheye import UnifiedCamera, read_camera
 from tokenadapt.recipe.data import DatasetMeta, camera_to_dict, load_image
-from tokenadapt.recipe.datasets import DatasetOption, register_dataset
 from tokenadapt.recipe.datasets._common import EvalDataset, Geometry, need, parse_size
+from tokenadapt.recipe.datasets.registry import DatasetOption, register_dataset
 
 __all__ = ["Kitti360", "load_kitti360_calibration", "project_scan"]
 

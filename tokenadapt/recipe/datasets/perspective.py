@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch.utils.data import Dataset
 
 from tokenadapt.fisheye import Camera, Pinhole, read_camera, warp_grid
-from tokenadapt.recipe.data import IMAGE_EXTENSIONS, _list_files, camera_to_dict, load_image
-from tokenadapt.recipe.datasets import DatasetOption, register_dataset
+from tokenadapt.recipe.data import IMAGE_EXTENSIONS, camera_to_dict, list_files, load_image
 from tokenadapt.recipe.datasets._common import Geometry, need, parse_size
+from tokenadapt.recipe.datasets.registry import DatasetOption, register_dataset
 
 __all__ = ["PerspectiveImages"]
 
@@ -61,7 +62,7 @@ class PerspectiveImages(Dataset):
             if not isinstance(self.source_camera, Pinhole) and not undistort:
                 raise ValueError(f"the images' camera is {type(self.source_camera).__name__} (distorted) and "
                                  "undistort=False; pass undistort=True to resample them onto a pinhole")
-        self.files = _list_files(self.root, IMAGE_EXTENSIONS)
+        self.files = list_files(self.root, IMAGE_EXTENSIONS)
         if not self.files:
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {self.root}")
         self.stems = [p.relative_to(self.root).with_suffix("").as_posix() for p in self.files]
@@ -89,9 +90,9 @@ class PerspectiveImages(Dataset):
         if self.source_camera is not None:
             height, width = self.source_camera.height, self.source_camera.width
         else:
-            from tokenadapt.recipe.data import _pil
+            from tokenadapt.recipe.data import require_pil
 
-            with _pil().open(self.files[0]) as image:
+            with require_pil().open(self.files[0]) as image:
                 width, height = image.size
         pinhole = self.cameras(height, width)[1]
         return float(2 * math.degrees(math.atan((pinhole.width / 2) / float(pinhole.fx))))
@@ -121,4 +122,4 @@ OPTIONS = (
     DatasetOption("camera_id", int, None, "which camera of a COLMAP cameras.txt"),
     DatasetOption("undistort", bool, True, "resample distorted images onto their pinhole"),
 )
-register_dataset("perspective", PerspectiveImages, OPTIONS)
+register_dataset("perspective", PerspectiveImages, OPTIONS, purpose="train")

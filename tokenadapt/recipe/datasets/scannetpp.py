@@ -34,9 +34,9 @@ import numpy as np
 import torch
 
 from tokenadapt.fisheye import read_camera
-from tokenadapt.recipe.data import DatasetMeta, _pil, camera_to_dict, load_depth, load_image
-from tokenadapt.recipe.datasets import DatasetOption, register_dataset
+from tokenadapt.recipe.data import DatasetMeta, camera_to_dict, load_depth, load_image, require_pil
 from tokenadapt.recipe.datasets._common import EvalDataset, Geometry, need, parse_size
+from tokenadapt.recipe.datasets.registry import DatasetOption, register_dataset
 
 __all__ = ["ScanNetPP"]
 
@@ -135,7 +135,7 @@ class ScanNetPP(EvalDataset):
         depth = load_depth(self.depth_files[index], png_depth_scale=1000.0)  # millimetres
         mask = np.ones(depth.shape, dtype=bool)
         if self.mask_files[index] is not None:
-            raw = np.asarray(_pil().open(self.mask_files[index]))
+            raw = np.asarray(require_pil().open(self.mask_files[index]))
             mask = (raw[..., 0] if raw.ndim == 3 else raw) != 0
         g = self.geometry
         return g.image(image), g.depth(depth), g.depth(mask)
