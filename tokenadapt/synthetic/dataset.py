@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Callable, Literal, Union
+from typing import Callable, Sequence, Union
 
 import torch
 from torch.utils.data import Dataset
 
 from tokenadapt.synthetic.raycast import camera_rays, render
-from tokenadapt.synthetic.scenes import sample_scene
+from tokenadapt.synthetic.scenes import FAMILIES, sample_scene
 
-__all__ = ["CameraSpec", "SyntheticDepthDataset", "random_pinhole"]
+__all__ = ["CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole"]
 
 CameraSpec = Union[object, Callable[[torch.Generator], object]]
 """A ``tokenadapt.fisheye`` camera, or a function that draws one from a generator."""
@@ -36,6 +36,21 @@ def random_pinhole(
     return draw
 
 
+def families_except(held_out: str | Sequence[str]) -> tuple[str, ...]:
+    """Every registered scene family but ``held_out`` (a name or several), in registry order.
+
+    The training side of a leave-one-family-out split; the test side is the held-out family.
+
+    >>> "terrain" in families_except("terrain"), "room" in families_except("terrain")
+    (False, True)
+    """
+    names = (held_out,) if isinstance(held_out, str) else tuple(held_out)
+    unknown = [n for n in names if n not in FAMILIES]
+    if unknown:
+        raise ValueError(f"held_out={unknown} are not scene families; use names from {sorted(FAMILIES)}")
+    return tuple(n for n in FAMILIES if n not in names)
+
+
 class SyntheticDepthDataset(Dataset):
     """``n`` renders of scene family ``family`` through ``camera``; item ``i`` depends only on ``(seed, i)``.
 
@@ -43,10 +58,15 @@ class SyntheticDepthDataset(Dataset):
     not hit), ``raydist (H, W)``, ``valid (H, W)`` bool (see ``tokenadapt.synthetic.raycast``).
 
     Args:
-        family: ``"room"``, ``"street"``, or ``"mixed"`` (even items rooms, odd items streets).
+        family: a registered family (``tokenadapt.synthetic.scenes.FAMILIES``), or ``"mixed"``:
+            item ``i`` is of ``families[i % len(families)]``.
         camera: a camera, or a function of a ``torch.Generator`` that returns one per item.
         n: number of items.
         seed: selects the scenes; use different seeds for training and evaluation sets.
+        families: the families ``"mixed"`` cycles through; ``None`` means ``("room", "street")``
+            (even items rooms, odd items streets, the world the shipped sandbox was trained
+            on). Leave-one-family-out: ``families=families_except(name)`` for training and
+            ``family=name`` for the test.
 
     >>> from tokenadapt.fisheye import KannalaBrandt
     >>> ds = SyntheticDepthDataset("street", KannalaBrandt.equidistant(180.0, 32, 32), n=2, seed=0)
@@ -56,13 +76,21 @@ class SyntheticDepthDataset(Dataset):
     """
 
     def __init__(
-        self, family: Literal["room", "street", "mixed"], camera: CameraSpec, n: int, seed: int = 0
+        self, family: str, camera: CameraSpec, n: int, seed: int = 0, families: Sequence[str] | None = None
     ) -> None:
-        if family not in ("room", "street", "mixed"):
-            raise ValueError(f"family={family!r}; expected 'room', 'street' or 'mixed'")
+        if family != "mixed" and family not in FAMILIES:
+            raise ValueError(f"family={family!r}; expected 'mixed' or one of {sorted(FAMILIES)}")
+        if families is not None:
+            families = (families,) if isinstance(families, str) else tuple(families)
+            if family != "mixed":
+                raise ValueError(f"families={families} only applies to family='mixed', got family={family!r}")
+            unknown = [f for f in families if f not in FAMILIES]
+            if unknown or not families:
+                raise ValueError(f"families={families}: {unknown or 'empty'}; expected names from {sorted(FAMILIES)}")
         if n < 0:
             raise ValueError(f"n={n} must be >= 0")
         self.family, self.camera, self.n, self.seed = family, camera, int(n), int(seed)
+        self.families: tuple[str, ...] = (family,) if family != "mixed" else (families or ("room", "street"))
         self._fixed_rays = None if callable(camera) and not hasattr(camera, "unproject") else camera_rays(camera)
 
     def __len__(self) -> int:
@@ -71,6 +99,10 @@ class SyntheticDepthDataset(Dataset):
     def scene_seed(self, index: int) -> int:
         """The seed of item ``index``'s scene (also drives its camera draw)."""
         return self.seed * 1_000_003 + index
+
+    def family_of(self, index: int) -> str:
+        """The scene family of item ``index``."""
+        return self.families[index % len(self.families)]
 
     def camera_for(self, index: int) -> object:
         """The camera that renders item ``index`` (drawn from ``scene_seed(index) + 7919`` when drawn)."""
@@ -81,8 +113,7 @@ class SyntheticDepthDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < self.n:
             raise IndexError(f"index {index} out of range for a dataset of {self.n} renders")
-        family = self.family if self.family != "mixed" else ("room", "street")[index % 2]
-        scene = sample_scene(family, self.scene_seed(index))
+        scene = sample_scene(self.family_of(index), self.scene_seed(index))
         if self._fixed_rays is not None:
             rays, ray_valid = self._fixed_rays
         else:

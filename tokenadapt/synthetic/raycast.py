@@ -14,8 +14,12 @@ Semantics of the outputs, per pixel:
 - ``valid``: ``hit`` and ``zdepth > 0``: the pixel carries usable z-depth ground truth. Sky,
   pixels outside the lens's image circle (``ray_valid`` false) and rays at or behind 90 degrees
   from the optical axis are invalid.
-- ``rgb``: Lambertian shading of textured surfaces under one directional light; sky pixels get
-  a sky gradient (visible in the image, invalid for depth); pixels with ``ray_valid`` false are 0.
+- ``rgb``: Lambertian shading of textured surfaces under one directional light (of colour
+  ``scene.light_color``), blended towards the horizon colour by ``scene.haze`` with distance;
+  sky pixels get the scene's sky gradient and clouds (visible in the image, invalid for depth);
+  everything is multiplied by ``scene.exposure`` and clipped to [0, 1]; pixels with
+  ``ray_valid`` false are 0. Scenes that leave those fields at their defaults render exactly as
+  before they existed.
 """
 
 from __future__ import annotations
@@ -25,14 +29,13 @@ from typing import NamedTuple
 
 import torch
 
-from tokenadapt.synthetic.scenes import Scene
+from tokenadapt.synthetic.primitives import Scene
 from tokenadapt.synthetic.textures import sample_textures, texture_bank
 
 __all__ = ["RenderOutput", "camera_rays", "pixel_footprint", "render", "render_camera"]
 
 _EPS = 1e-4  # minimum ray parameter: ignore self-hits at the camera centre
-_SKY_ZENITH = torch.tensor([0.35, 0.55, 0.9])
-_SKY_HORIZON = torch.tensor([0.85, 0.9, 0.95])
+_CLOUD_HEIGHT = 1000.0  # metres; clouds are a noise texture on this plane, seen from below
 
 
 class RenderOutput(NamedTuple):
@@ -191,6 +194,7 @@ def _cull(scene: Scene, axis: torch.Tensor, cos_max_angle: float) -> Scene:
         cyl_base=scene.cyl_base[k_cyl], cyl_radius=scene.cyl_radius[k_cyl], cyl_height=scene.cyl_height[k_cyl],
         material_texture=scene.material_texture[k_mat], material_tint=scene.material_tint[k_mat],
         material_offset=scene.material_offset[k_mat],
+        material_scale=None if scene.material_scale is None else scene.material_scale[k_mat],
     )
 
 
@@ -261,21 +265,12 @@ def render(scene: Scene, rays: torch.Tensor, ray_valid: torch.Tensor) -> RenderO
     rgb = torch.zeros(d.shape[0], 3)
     idx = hit.nonzero()[:, 0]
     if idx.numel():
-        th, dh = t[idx], d[idx]
-        x = o + th[:, None] * dh
-        normal, uv, material = _surface(scene, kind[idx], prim[idx], x)
-        cos_in = (normal * dh).sum(-1)
-        normal = torch.where(cos_in[:, None] > 0, -normal, normal)  # face the camera
-        footprint = th * footprint_angle[idx] / cos_in.abs().clamp_min(0.2)
-        bank = texture_bank()
-        albedo = sample_textures(bank, scene.material_texture[material], uv + scene.material_offset[material], footprint)
-        lambert = (normal @ scene.light_dir).clamp_min(0)
-        shade = scene.ambient + (1 - scene.ambient) * lambert
-        rgb[idx] = (albedo * scene.material_tint[material] * shade[:, None]).clamp(0, 1)
+        rgb[idx] = _shade(scene, t[idx], d[idx], kind[idx], prim[idx], o, footprint_angle[idx])
     sky = ray_valid.reshape(-1) & ~hit
     if sky.any():
-        up = d[sky, 1].clamp(0, 1).sqrt()[:, None]
-        rgb[sky] = _SKY_HORIZON * (1 - up) + _SKY_ZENITH * up
+        rgb[sky] = _sky(scene, d[sky], footprint_angle[sky])
+    if scene.exposure != 1.0:
+        rgb = (rgb * scene.exposure).clamp(0, 1)
 
     raydist = torch.where(hit, t, 0.0)
     zdepth = raydist * rays.reshape(-1, 3)[:, 2]
@@ -287,6 +282,45 @@ def render(scene: Scene, rays: torch.Tensor, ray_valid: torch.Tensor) -> RenderO
         valid=valid.reshape(h, w),
         hit=hit.reshape(h, w),
     )
+
+
+def _shade(scene: Scene, th: torch.Tensor, dh: torch.Tensor, kind: torch.Tensor, prim: torch.Tensor,
+           o: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """RGB ``(M, 3)`` of ``M`` hits at ray parameters ``th`` along world directions ``dh (M, 3)``."""
+    x = o + th[:, None] * dh
+    normal, uv, material = _surface(scene, kind, prim, x)
+    cos_in = (normal * dh).sum(-1)
+    normal = torch.where(cos_in[:, None] > 0, -normal, normal)  # face the camera
+    footprint = th * angle / cos_in.abs().clamp_min(0.2)
+    scale = None if scene.material_scale is None else scene.material_scale[material]
+    albedo = sample_textures(texture_bank(), scene.material_texture[material], uv + scene.material_offset[material],
+                             footprint, scale)
+    lambert = (normal @ scene.light_dir).clamp_min(0)
+    if scene.light_color == (1.0, 1.0, 1.0):
+        shade = (scene.ambient + (1 - scene.ambient) * lambert)[:, None]
+    else:
+        shade = scene.ambient + (1 - scene.ambient) * lambert[:, None] * torch.tensor(scene.light_color)
+    rgb = (albedo * scene.material_tint[material] * shade).clamp(0, 1)
+    if scene.haze > 0:  # aerial perspective: transmittance exp(-haze * t) towards the horizon colour
+        keep = torch.exp(-scene.haze * th)[:, None]
+        rgb = rgb * keep + torch.tensor(scene.sky_horizon) * (1 - keep)
+    return rgb
+
+
+def _sky(scene: Scene, d: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """RGB ``(M, 3)`` of escaped rays with world directions ``d (M, 3)``: gradient, then clouds."""
+    up = d[:, 1].clamp(0, 1).sqrt()[:, None]
+    rgb = torch.tensor(scene.sky_horizon) * (1 - up) + torch.tensor(scene.sky_zenith) * up
+    if scene.clouds > 0:
+        rise = d[:, 1].clamp_min(0.02)
+        uv = d[:, [0, 2]] / rise[:, None] * _CLOUD_HEIGHT  # where the ray meets the cloud plane
+        bank = texture_bank()
+        tex = torch.full((d.shape[0],), bank.index("noise_coarse"), dtype=torch.long)
+        footprint = _CLOUD_HEIGHT * angle / rise**2  # grazing rays see the plane foreshortened
+        density = sample_textures(bank, tex, uv, footprint, torch.full((d.shape[0],), 250.0))[:, :1]
+        cover = ((density - (1 - scene.clouds)) / 0.25).clamp(0, 1) * (d[:, 1:2] / 0.1).clamp(0, 1)
+        rgb = rgb * (1 - cover) + 0.95 * cover
+    return rgb
 
 
 def render_camera(scene: Scene, camera) -> RenderOutput:

@@ -1,167 +1,49 @@
-"""Procedural scenes: rooms and streets, as a few tensors of primitives, deterministic by seed.
+"""Scene families: procedural worlds as a few tensors of primitives, deterministic by seed.
 
-World frame: metres, ``+y`` up, the ground / floor at ``y = 0``. Four primitive kinds, each a
-batch of tensors so the renderer can intersect all of them at once:
+A family is a sampler ``torch.Generator -> Scene`` registered under a name (``FAMILIES``).
+``room`` and ``street`` are the world the shipped sandbox was trained on; the others
+(``tokenadapt.synthetic.families``) widen it so that a model trained on all families but one
+can be tested on the one it never saw:
 
-- planes ``n . x = offset`` (room walls, floor, ceiling; the street's ground),
-- axis-aligned boxes ``[lo, hi]`` (furniture, crates, buildings, kerbs, cars),
-- spheres (balls, tree crowns),
-- vertical cylinders standing on ``base`` with ``radius`` and ``height`` (poles, pillars, bins).
+- ``room``: a closed rectangular room with furniture-like boxes, balls and cylinders;
+- ``street``: a straight street of building blocks, lamps, trees and cars, open to the sky;
+- ``shaped_room``: convex rooms of 4-8 walls at any angle, sloped ceilings, pillars, alcoves;
+- ``corridor``: long corridors with doors, pillars and staircases;
+- ``clutter``: rooms crowded with tables, chairs, shelves and stacked crates, seen from low;
+- ``terrain``: open ground, tilted, with hills, rocks, trees, haze and clouds;
+- ``town``: crossings of streets with parked and moving cars, trees, varied skies;
+- ``tabletop``: small objects on a surface in a small box, seen from 0.2-0.8 m.
 
-Every primitive has a material: a texture of fixed world size (see ``textures.TEXTURES``), a
-colour tint and a uv offset. Objects come in a few standard sizes (crates, tables, cars, street
-poles, storeys of 3 m) so that known sizes, fixed texture scales and straight edges are monocular
-depth cues a model can learn, and that a fisheye lens distorts.
+Objects come in standard sizes (crates, tables, cars, storeys of 3 m) and textures have physical
+sizes, so that known sizes, texture scales and straight edges are monocular depth cues a model
+can learn, and that a fisheye lens distorts. Scene primitives are described in
+``tokenadapt.synthetic.primitives``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from typing import Callable
 
 import torch
 
-from tokenadapt.synthetic.textures import texture_bank
+from tokenadapt.synthetic import families as _families
+from tokenadapt.synthetic.primitives import Scene, SceneBuilder, camera_pose
 
-__all__ = ["Scene", "SceneFamily", "camera_pose", "sample_room", "sample_scene", "sample_street"]
+__all__ = [
+    "FAMILIES",
+    "Scene",
+    "SceneFamily",
+    "camera_pose",
+    "family_names",
+    "register_family",
+    "sample_room",
+    "sample_scene",
+    "sample_street",
+]
 
-SceneFamily = Literal["room", "street"]
-
-
-@dataclass
-class Scene:
-    """A scene and the pose of the camera that views it. All tensors are float32 unless noted.
-
-    Attributes:
-        origin: ``(3,)`` camera centre in world coordinates.
-        rotation: ``(3, 3)`` camera-to-world rotation; its columns are the camera's x (right),
-            y (down) and z (optical axis) directions in the world (OpenCV camera convention).
-        plane_normal: ``(P, 3)`` unit normals; plane_offset ``(P,)``; plane_u / plane_v ``(P, 3)``
-            unit tangents that map a hit point to texture coordinates.
-        box_lo, box_hi: ``(B, 3)`` corners of axis-aligned boxes.
-        sphere_center: ``(S, 3)``; sphere_radius ``(S,)``.
-        cyl_base: ``(C, 3)`` centre of the bottom cap; cyl_radius, cyl_height ``(C,)``.
-        material_texture: ``(P + B + S + C,)`` long texture ids, primitives in the order planes,
-            boxes, spheres, cylinders; material_tint ``(K, 3)``; material_offset ``(K, 2)`` metres.
-        light_dir: ``(3,)`` unit direction towards the (directional) light.
-        ambient: fraction of light that reaches surfaces facing away from the light.
-        family: which sampler made the scene.
-        sky: whether rays can escape (streets); escaped rays show the sky and are invalid.
-    """
-
-    origin: torch.Tensor
-    rotation: torch.Tensor
-    plane_normal: torch.Tensor
-    plane_offset: torch.Tensor
-    plane_u: torch.Tensor
-    plane_v: torch.Tensor
-    box_lo: torch.Tensor
-    box_hi: torch.Tensor
-    sphere_center: torch.Tensor
-    sphere_radius: torch.Tensor
-    cyl_base: torch.Tensor
-    cyl_radius: torch.Tensor
-    cyl_height: torch.Tensor
-    material_texture: torch.Tensor
-    material_tint: torch.Tensor
-    material_offset: torch.Tensor
-    light_dir: torch.Tensor
-    ambient: float
-    family: str = "custom"
-    sky: bool = False
-
-
-def camera_pose(
-    position: tuple[float, float, float], yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Camera origin ``(3,)`` and camera-to-world rotation ``(3, 3)`` from a position and angles.
-
-    Yaw turns about the world's up axis (0 looks along ``+z``), pitch tilts the optical axis up,
-    roll turns the image clockwise about the optical axis.
-
-    >>> origin, rot = camera_pose((0.0, 1.5, 0.0), yaw_deg=0.0)
-    >>> rot[:, 2].tolist(), rot[:, 1].tolist()
-    ([0.0, 0.0, 1.0], [0.0, -1.0, 0.0])
-    """
-    yaw, pitch, roll = (math.radians(a) for a in (yaw_deg, pitch_deg, roll_deg))
-    forward = torch.tensor([math.cos(pitch) * math.sin(yaw), math.sin(pitch), math.cos(pitch) * math.cos(yaw)])
-    up = torch.tensor([-math.sin(pitch) * math.sin(yaw), math.cos(pitch), -math.sin(pitch) * math.cos(yaw)])
-    down = -up
-    right = torch.linalg.cross(down, forward)  # x = y cross z for a right-handed camera frame
-    c, s = math.cos(roll), math.sin(roll)
-    x_axis, y_axis = c * right + s * down, -s * right + c * down
-    rot = torch.stack([x_axis, y_axis, forward], dim=1)
-    return torch.tensor(position, dtype=torch.float32), rot.float().where(rot.abs() > 1e-7, torch.zeros(()))
-
-
-class _Builder:
-    """Collects primitives and materials while a sampler runs; ``build`` makes the ``Scene``."""
-
-    def __init__(self, gen: torch.Generator) -> None:
-        self.gen = gen
-        self.bank = texture_bank()
-        self.planes: list[tuple] = []
-        self.boxes: list[tuple] = []
-        self.spheres: list[tuple] = []
-        self.cylinders: list[tuple] = []
-
-    def uniform(self, lo: float, hi: float) -> float:
-        return lo + (hi - lo) * torch.rand((), generator=self.gen, dtype=torch.float64).item()
-
-    def choice(self, options: list):
-        return options[int(torch.randint(len(options), (), generator=self.gen))]
-
-    def material(self, textures: list[str], saturation: float = 0.5) -> tuple[int, list[float], list[float]]:
-        """A random texture from ``textures``, a random tint and uv offset."""
-        tex = self.bank.index(self.choice(textures))
-        hue = torch.rand(3, generator=self.gen, dtype=torch.float64)
-        tint = (1 - saturation) + saturation * hue / hue.max()
-        brightness = self.uniform(0.6, 1.0)
-        offset = [self.uniform(0, 10), self.uniform(0, 10)]
-        return tex, (tint * brightness).tolist(), offset
-
-    def plane(self, normal, offset: float, u, v, mat) -> None:
-        self.planes.append((normal, offset, u, v, mat))
-
-    def box(self, lo, hi, mat) -> None:
-        self.boxes.append((lo, hi, mat))
-
-    def sphere(self, center, radius: float, mat) -> None:
-        self.spheres.append((center, radius, mat))
-
-    def cylinder(self, base, radius: float, height: float, mat) -> None:
-        self.cylinders.append((base, radius, height, mat))
-
-    def build(self, origin, rotation, light_dir, ambient: float, family: str, sky: bool) -> Scene:
-        def t(rows, width):
-            return torch.tensor(rows, dtype=torch.float32).reshape(-1, width)
-
-        mats = [p[-1] for p in self.planes + self.boxes + self.spheres + self.cylinders]
-        light = torch.tensor(light_dir, dtype=torch.float32)
-        return Scene(
-            origin=origin,
-            rotation=rotation,
-            plane_normal=t([p[0] for p in self.planes], 3),
-            plane_offset=t([p[1] for p in self.planes], 1)[:, 0],
-            plane_u=t([p[2] for p in self.planes], 3),
-            plane_v=t([p[3] for p in self.planes], 3),
-            box_lo=t([b[0] for b in self.boxes], 3),
-            box_hi=t([b[1] for b in self.boxes], 3),
-            sphere_center=t([s[0] for s in self.spheres], 3),
-            sphere_radius=t([s[1] for s in self.spheres], 1)[:, 0],
-            cyl_base=t([c[0] for c in self.cylinders], 3),
-            cyl_radius=t([c[1] for c in self.cylinders], 1)[:, 0],
-            cyl_height=t([c[2] for c in self.cylinders], 1)[:, 0],
-            material_texture=torch.tensor([m[0] for m in mats], dtype=torch.long),
-            material_tint=t([m[1] for m in mats], 3),
-            material_offset=t([m[2] for m in mats], 2),
-            light_dir=light / light.norm(),
-            ambient=ambient,
-            family=family,
-            sky=sky,
-        )
-
+SceneFamily = str
+"""A name in ``FAMILIES`` (``"room"``, ``"street"``, ``"terrain"``, ...)."""
 
 # Standard object sizes (width x, height y, depth z) in metres: known sizes are a depth cue.
 _ROOM_BOXES = [(0.5, 0.5, 0.5), (0.4, 0.4, 0.4), (1.2, 0.75, 0.7), (0.6, 1.8, 0.45), (0.8, 0.45, 0.8)]
@@ -175,7 +57,7 @@ def sample_room(gen: torch.Generator) -> Scene:
     Args:
         gen: source of randomness; the scene is a pure function of its state.
     """
-    b = _Builder(gen)
+    b = SceneBuilder(gen)
     width, depth, height = b.uniform(3.0, 8.0), b.uniform(3.0, 10.0), b.uniform(2.4, 3.2)
     ex, ey, ez = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
     b.plane(ey, 0.0, ex, ez, b.material(["tiles", "planks", "checker"], 0.3))  # floor
@@ -225,7 +107,7 @@ def sample_street(gen: torch.Generator) -> Scene:
     Args:
         gen: source of randomness; the scene is a pure function of its state.
     """
-    b = _Builder(gen)
+    b = SceneBuilder(gen)
     road = b.uniform(3.5, 7.0)  # half width of the carriageway
     walk = b.uniform(2.0, 4.0)  # pavement width
     ex, ey, ez = [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]
@@ -268,6 +150,39 @@ def sample_street(gen: torch.Generator) -> Scene:
     return b.build(origin, rot, light, b.uniform(0.3, 0.5), "street", sky=True)
 
 
+FAMILIES: dict[str, Callable[[torch.Generator], Scene]] = {
+    "room": sample_room,
+    "street": sample_street,
+    **_families.SAMPLERS,
+}
+"""Scene family name -> sampler; ``register_family`` adds one."""
+
+
+def register_family(name: str, sampler: Callable[[torch.Generator], Scene]) -> None:
+    """Add a scene family, so ``sample_scene`` and ``SyntheticDepthDataset`` can use it.
+
+    Args:
+        name: the family's name; must not be registered already.
+        sampler: a pure function of a ``torch.Generator`` that returns a ``Scene``.
+    """
+    if not isinstance(name, str) or not name or name == "mixed":
+        raise ValueError(f"family name {name!r} must be a non-empty string other than 'mixed'")
+    if name in FAMILIES:
+        raise ValueError(f"scene family {name!r} is already registered; pick another name")
+    if not callable(sampler):
+        raise TypeError(f"sampler for {name!r} must be callable (torch.Generator -> Scene), got {type(sampler).__name__}")
+    FAMILIES[name] = sampler
+
+
+def family_names() -> tuple[str, ...]:
+    """Registered family names in registration order.
+
+    >>> family_names()[:2]
+    ('room', 'street')
+    """
+    return tuple(FAMILIES)
+
+
 def sample_scene(family: SceneFamily, seed: int) -> Scene:
     """The scene of ``family`` for ``seed``; same seed, same scene, on every machine.
 
@@ -275,7 +190,9 @@ def sample_scene(family: SceneFamily, seed: int) -> Scene:
     >>> bool((a.box_lo == b.box_lo).all()), a.family
     (True, 'room')
     """
-    samplers = {"room": sample_room, "street": sample_street}
-    if family not in samplers:
-        raise ValueError(f"family={family!r} is not a scene family; use one of {sorted(samplers)}")
-    return samplers[family](torch.Generator().manual_seed(int(seed)))
+    if family not in FAMILIES:
+        raise ValueError(f"family={family!r} is not a scene family; use one of {sorted(FAMILIES)}")
+    scene = FAMILIES[family](torch.Generator().manual_seed(int(seed)))
+    if scene.family != family:  # registered samplers may be shared; the name is what the caller asked for
+        scene.family = family
+    return scene

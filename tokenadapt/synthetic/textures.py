@@ -7,9 +7,13 @@ fisheye lens bends and compresses that cue in a way a model trained on pinhole i
 seen. Random per-surface texture scale would erase the cue (the issue measured a model that then
 learned only the image-independent prior).
 
-Textures come from two sources: procedural patterns (tiles, bricks, planks, facades with windows,
-road markings) and the photos bundled in scikit-image's wheel (no download). The bank is built
-once per process and cached.
+Textures come from three sources (``PROCEDURAL``, ``PHOTOS``, ``NOISE``): procedural patterns
+(tiles, bricks, planks, facades with windows, road markings, cobbles, dots, ...), the photos
+bundled in scikit-image's wheel (no download), and tileable fractal noise. The scene families
+added for zero-shot tests (``tokenadapt.synthetic.families``) draw from all three and may also
+scale a surface's texture by a factor from a small fixed set (``Scene.material_scale``), so one
+pattern appears at several world sizes there; ``room`` and ``street`` keep scale 1. The bank is
+built once per process and cached.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["TEXTURES", "TextureBank", "sample_textures", "texture_bank"]
+__all__ = ["NOISE", "PHOTOS", "PROCEDURAL", "TEXTURES", "TextureBank", "sample_textures", "texture_bank"]
 
 TEXTURE_SIZE = 128
 """Texels per tile side; every texture in the bank has this resolution."""
@@ -46,7 +50,45 @@ TEXTURES: dict[str, float] = {
     "chelsea": 1.0,
     "astronaut": 1.0,
     "stripes": 0.4,
+    # Added for the zero-shot families; appended so the ids above (and old renders) do not move.
+    "cobbles": 1.0,
+    "dots": 0.5,
+    "zigzag": 1.0,
+    "veins": 1.5,
+    "grid": 2.0,
+    "leaves": 1.0,
+    "rock": 3.0,
+    "noise_fine": 0.5,
+    "noise_coarse": 4.0,
+    "noise_color": 2.0,
+    "camera_photo": 2.0,
+    "coins_photo": 0.5,
+    "moon_photo": 4.0,
+    "rocket_photo": 3.0,
+    "hubble_photo": 5.0,
+    "ihc_photo": 1.0,
+    "retina_photo": 1.0,
+    "page_photo": 0.6,
+    "text_photo": 0.8,
+    "cell_photo": 1.0,
+    "clock_photo": 1.0,
 }
+
+# Photos bundled in scikit-image's wheel (texture name -> skimage.data function); none downloads.
+_PHOTOS = {"brick_photo": "brick", "gravel": "gravel", "grass": "grass", "coffee": "coffee",
+           "chelsea": "chelsea", "astronaut": "astronaut", "camera_photo": "camera", "coins_photo": "coins",
+           "moon_photo": "moon", "rocket_photo": "rocket", "hubble_photo": "hubble_deep_field",
+           "ihc_photo": "immunohistochemistry", "retina_photo": "retina", "page_photo": "page",
+           "text_photo": "text", "cell_photo": "cell", "clock_photo": "clock"}
+
+NOISE: tuple[str, ...] = ("noise_fine", "noise_coarse", "noise_color")
+"""Textures that are fractal noise only (no pattern, no photo)."""
+
+PHOTOS: tuple[str, ...] = tuple(_PHOTOS)
+"""Textures cut from scikit-image's bundled photos."""
+
+PROCEDURAL: tuple[str, ...] = tuple(n for n in TEXTURES if n not in _PHOTOS and n not in NOISE)
+"""Textures drawn by a recipe in this module (patterns with a physical size)."""
 
 
 @dataclass(frozen=True)
@@ -164,11 +206,48 @@ def _procedural(name: str, gen: torch.Generator, s: int) -> torch.Tensor:
         return torch.where(line[None], torch.full((3, s, s), 0.9), value[None].expand(3, s, s))
     if name == "stripes":  # 0.1 m bands, for poles
         return grey(1.0) * (0.3 + 0.65 * ((rows // (s // 4)) % 2).float())[None]
+    return _procedural_extra(name, gen, s)
+
+
+def _procedural_extra(name: str, gen: torch.Generator, s: int) -> torch.Tensor:
+    """The patterns and noises added for the zero-shot families, ``(3, s, s)``."""
+    rows = torch.arange(s)[:, None].expand(s, s).float()
+    cols = torch.arange(s)[None, :].expand(s, s).float()
+    if name == "cobbles":  # 8 x 8 rounded stones of 0.125 m in staggered rows, dark joints
+        row = (rows // (s // 8)).long()
+        u = ((cols + (row % 2) * (s // 16)) % (s // 8)) / (s // 8) - 0.5
+        v = (rows % (s // 8)) / (s // 8) - 0.5
+        stone = (u.abs() ** 3 + v.abs() ** 3) < 0.09
+        value = (0.55 + 0.35 * _fbm(gen, s)) * torch.where(stone, 1.0, 0.3)
+        return torch.stack([value, value * 0.95, value * 0.85])
+    if name == "dots":  # 5 x 5 dots of 0.06 m on a 0.1 m lattice
+        u, v = (cols + 0.5) / s * 5, (rows + 0.5) / s * 5
+        dot = ((u - u.floor() - 0.5) ** 2 + (v - v.floor() - 0.5) ** 2) < 0.09
+        return torch.full((3, s, s), 0.9) * (0.3 + 0.7 * (~dot).float())[None]
+    if name == "zigzag":  # chevrons, 4 per tile (0.25 m)
+        u, v = cols / s * 4, rows / s * 4
+        band = ((v + (u - u.floor() - 0.5).abs()) * 2).floor() % 2
+        return torch.full((3, s, s), 1.0) * (0.3 + 0.6 * band)[None]
+    if name == "veins":  # marble-like: a sine of coordinates perturbed by noise
+        value = 0.6 + 0.35 * torch.sin((cols / s * 2 + 3 * _fbm(gen, s)) * 2 * torch.pi).abs() ** 0.3
+        return torch.stack([value, value, value * 0.95]).clamp(0, 1)
+    if name == "grid":  # 0.5 m squares with thin lines, like a floor plan or a panel wall
+        return torch.full((3, s, s), 0.85) * (1 - 0.75 * _grid_lines(s, 4, 0.03))[None]
+    if name == "leaves":  # green blotches over dark gaps
+        value = _fbm(gen, s)
+        leaf = (value > 0.45).float() * (0.5 + 0.5 * _noise(gen, s, 16))
+        return torch.stack([0.25 * leaf + 0.05, 0.55 * leaf + 0.1, 0.2 * leaf + 0.05])
+    if name == "rock":  # ridged noise, grey-brown
+        value = 1 - (2 * _fbm(gen, s) - 1).abs()
+        value = 0.35 + 0.55 * value**2
+        return torch.stack([value, value * 0.92, value * 0.82])
+    if name == "noise_fine":
+        return _fbm(gen, s)[None].expand(3, s, s).clone()
+    if name == "noise_coarse":
+        return (0.2 + 0.8 * _noise(gen, s, 4))[None].expand(3, s, s).clone()
+    if name == "noise_color":
+        return torch.stack([_fbm(gen, s) for _ in range(3)])
     raise ValueError(f"no procedural recipe for texture {name!r}")
-
-
-_PHOTOS = {"brick_photo": "brick", "gravel": "gravel", "grass": "grass", "coffee": "coffee",
-           "chelsea": "chelsea", "astronaut": "astronaut"}
 
 
 def _atlas_rows(tile: torch.Tensor, levels: int) -> torch.Tensor:
@@ -206,7 +285,11 @@ def texture_bank() -> TextureBank:
 
 
 def sample_textures(
-    bank: TextureBank, texture: torch.Tensor, uv: torch.Tensor, footprint: torch.Tensor
+    bank: TextureBank,
+    texture: torch.Tensor,
+    uv: torch.Tensor,
+    footprint: torch.Tensor,
+    scale: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Trilinear (bilinear within and linear across mip levels) lookup for many points.
 
@@ -216,6 +299,7 @@ def sample_textures(
         uv: ``(M, 2)`` surface coordinates in metres (u along columns, v along rows).
         footprint: ``(M,)`` world size in metres that one pixel covers on the surface; picks
             the mip level so that distant textures are filtered rather than aliased.
+        scale: ``(M,)`` factor on each texture's world size (``None``: 1, the bank's sizes).
 
     Returns:
         ``(M, 3)`` RGB in [0, 1].
@@ -223,6 +307,8 @@ def sample_textures(
     s, levels = TEXTURE_SIZE, MIP_LEVELS
     _, _, h_atlas, w_atlas = bank.atlas.shape
     world = bank.world_size[texture]  # (M,)
+    if scale is not None:
+        world = world * scale
     level = torch.log2((footprint * s / world).clamp_min(1.0)).clamp(max=levels - 1)
     lev0 = level.floor().long().clamp(max=levels - 2)
     w_hi = (level - lev0).unsqueeze(-1)  # (M, 1) weight of the coarser level
