@@ -3,8 +3,9 @@
 import pytest
 import torch
 
-from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
-from tokenadapt.synthetic.scenes import sample_scene
+from tokenadapt.synthetic.dataset import SyntheticDepthDataset, families_except, random_pinhole
+from tokenadapt.synthetic.raycast import camera_rays, render
+from tokenadapt.synthetic.scenes import family_names, sample_scene
 from tokenadapt.synthetic.textures import TEXTURES, texture_bank
 
 
@@ -43,3 +44,35 @@ def test_texture_bank_covers_every_texture_in_range():
     assert 0 <= float(bank.atlas.min()) and float(bank.atlas.max()) <= 1
     with pytest.raises(ValueError, match="unknown texture"):
         bank.index("marble")
+
+
+@pytest.mark.parametrize("held_out", family_names())
+def test_leave_one_family_out_split_never_leaks(held_out):
+    pytest.importorskip("tokenadapt.fisheye")
+    others = families_except(held_out)
+    assert held_out not in others and set(others) | {held_out} == set(family_names())
+    n = 2 * len(others)
+    train = SyntheticDepthDataset("mixed", random_pinhole(16, 16), n=n, seed=0, families=others)
+    test = SyntheticDepthDataset(held_out, random_pinhole(16, 16), n=4, seed=1)
+    seen = [train.family_of(i) for i in range(n)]
+    assert held_out not in seen and set(seen) == set(others)
+    assert {test.family_of(i) for i in range(4)} == {held_out}
+    train_scenes = {(train.family_of(i), train.scene_seed(i)) for i in range(n)}
+    assert not train_scenes & {(test.family_of(i), test.scene_seed(i)) for i in range(4)}
+    # An item is the render of the family it claims: image equal to a direct render of that scene.
+    i = n - 1
+    direct = render(sample_scene(train.family_of(i), train.scene_seed(i)), *camera_rays(train.camera_for(i)))
+    assert torch.equal(train[i]["image"], direct.rgb)
+
+
+def test_mixed_default_is_rooms_then_streets_and_bad_families_raise():
+    ds = SyntheticDepthDataset("mixed", random_pinhole(16, 16), n=4)
+    assert [ds.family_of(i) for i in range(4)] == ["room", "street", "room", "street"]
+    with pytest.raises(ValueError, match="only applies to family='mixed'"):
+        SyntheticDepthDataset("room", random_pinhole(16, 16), n=4, families=["street"])
+    with pytest.raises(ValueError, match="forest"):
+        SyntheticDepthDataset("mixed", random_pinhole(16, 16), n=4, families=["room", "forest"])
+    with pytest.raises(ValueError, match="'forest'"):
+        SyntheticDepthDataset("forest", random_pinhole(16, 16), n=4)
+    with pytest.raises(ValueError, match="not scene families"):
+        families_except("forest")
