@@ -1,0 +1,159 @@
+"""Zero-shot credibility of a sandbox depth model: per scene family, against image-independent priors.
+
+    python benchmarks/zero_shot.py                        # shipped sandbox, every family, 64 images each
+    python benchmarks/zero_shot.py --fov 90 --fisheye 160 200 --n 32
+    python benchmarks/zero_shot.py --weights my.safetensors --families terrain town
+
+For each family it renders ``--n`` images (64 x 64 by default) through a pinhole of ``--fov``
+degrees and, with ``--fisheye``, through equidistant Kannala-Brandt lenses of those fields of
+view, and scores three predictions of the **ray distance** (the distance along each pixel's ray,
+sound at any angle) on every pixel that hits a surface within ``--max-depth``:
+
+- ``model``: the model's relative inverse depth, aligned per image by scale and shift on the
+  ground-truth inverse ray distance (``align_on_inverse_raydist``);
+- ``ramp``: prior (a), constant + vertical ramp + radial bowl fitted per image by least squares
+  on the ground-truth inverse ray distance itself (an upper bound on what knowing only "up is far,
+  the centre is far" gives);
+- ``mean map``: prior (b), the mean inverse ray distance per pixel over the family's images,
+  aligned per image exactly like the model.
+
+AbsRel and delta1 are computed per image and averaged. ``model / prior`` is the ratio of AbsRel;
+a model that generalises is clearly better than both priors (ratio <= 0.8, ``credible``). The
+priors see the ground truth, the model only the image: a ratio above 1 means the image did not
+help at all. Renders and the model run on ``--threads`` threads (default one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import torch
+
+CREDIBLE = 0.8  # model / prior AbsRel ratio at or below which a model is clearly better than the prior
+
+
+def align_on_inverse_raydist(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-image ``s * pred + t`` fitted by least squares to ``1 / raydist`` on ``mask``.
+
+    The alignment every relative prediction gets here (the model and the mean-map prior).
+
+    Args:
+        pred: ``(B, H, W)`` relative inverse depth.
+        raydist: ``(B, H, W)`` ground-truth ray distance, positive on ``mask``.
+        mask: ``(B, H, W)`` bool, the pixels that enter the fit.
+
+    Returns:
+        ``(B, H, W)`` aligned inverse ray distance.
+    """
+    ones = torch.ones_like(pred)
+    return fit_least_squares(torch.stack([pred, ones], 1), raydist, mask)
+
+
+def fit_least_squares(basis: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-image linear combination of ``basis (B, K, H, W)`` closest to ``1 / raydist`` on ``mask``, ``(B, H, W)``."""
+    m = mask.double()[:, None]  # (B, 1, H, W)
+    target = torch.where(mask, 1.0 / raydist.double().clamp_min(1e-6), 0.0)[:, None]
+    a = basis.double() * m
+    gram = torch.einsum("bkhw,bjhw->bkj", a, basis.double())  # (B, K, K)
+    rhs = (a * target).sum((2, 3))  # (B, K)
+    eye = torch.eye(basis.shape[1], dtype=torch.float64)
+    ridge = 1e-9 * gram.diagonal(dim1=1, dim2=2).amax(-1) + 1e-12  # keeps empty or flat images solvable
+    coef = torch.linalg.solve(gram + ridge[:, None, None] * eye, rhs)
+    return torch.einsum("bk,bkhw->bhw", coef, basis.double()).float()
+
+
+def ramp_bowl_basis(b: int, h: int, w: int) -> torch.Tensor:
+    """Prior (a)'s basis ``(B, 3, H, W)``: constant, vertical ramp in [-1, 1], squared radius."""
+    v, u = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+    return torch.stack([torch.ones_like(v), v, u * u + v * v])[None].expand(b, 3, h, w)
+
+
+def raydist_scores(inv_pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict:
+    """AbsRel and delta1 of ``1 / inv_pred`` (capped at ``max_depth``) against ``raydist`` on ``mask``, image means."""
+    pred = 1.0 / inv_pred.clamp_min(1.0 / max_depth)
+    gt = torch.where(mask, raydist, torch.ones_like(raydist))
+    m = mask.float()
+    count = m.sum((1, 2))
+    rel = ((pred - gt).abs() / gt * m).sum((1, 2)) / count.clamp_min(1)
+    good = ((torch.maximum(pred / gt, gt / pred) < 1.25).float() * m).sum((1, 2)) / count.clamp_min(1)
+    keep = count > 0
+    return {"abs_rel": float(rel[keep].mean()), "delta1": float(good[keep].mean()), "images": int(keep.sum())}
+
+
+@torch.no_grad()
+def score_family(model, family: str, camera, n: int, seed: int, max_depth: float) -> dict:
+    """Model and both priors on ``n`` renders of ``family`` through ``camera``."""
+    from tokenadapt.synthetic import SyntheticDepthDataset
+
+    data = SyntheticDepthDataset(family, camera, n, seed=seed).stack()
+    images, raydist = data["image"].float() / 255, data["raydist"]
+    mask = (raydist > 1e-3) & (raydist <= max_depth)  # every pixel that hits a surface in range
+    pred = torch.cat([model(images[i : i + 32]) for i in range(0, n, 32)])
+    inv = torch.where(mask, 1.0 / raydist.clamp_min(1e-3), 0.0)
+    count = mask.float().sum(0)
+    mean_map = torch.where(count > 0, inv.sum(0) / count.clamp_min(1), inv.sum() / mask.sum().clamp_min(1))
+    b, h, w = raydist.shape
+    return {
+        "model": raydist_scores(align_on_inverse_raydist(pred, raydist, mask), raydist, mask, max_depth),
+        "ramp": raydist_scores(fit_least_squares(ramp_bowl_basis(b, h, w), raydist, mask), raydist, mask, max_depth),
+        "mean map": raydist_scores(align_on_inverse_raydist(mean_map.expand(b, h, w), raydist, mask), raydist, mask,
+                                   max_depth),
+        "pixels_valid": float(mask.float().mean()),
+    }
+
+
+def _print_table(lens: str, rows: dict[str, dict]) -> None:
+    print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
+    print("| family | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible (<= 0.8 both) |")
+    print("|---|---|---|---|---|---|---|")
+    for family, r in rows.items():
+        m, a, b = r["model"], r["ramp"], r["mean map"]
+        ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
+        ok = "yes" if max(ra, rb) <= CREDIBLE else "no"
+        print(f"| {family} | {m['abs_rel']:.3f} / {m['delta1']:.3f} | {a['abs_rel']:.3f} / {a['delta1']:.3f} | "
+              f"{b['abs_rel']:.3f} / {b['delta1']:.3f} | {ra:.2f} | {rb:.2f} | {ok} |", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", default=None, help="sandbox weights (default: the shipped model)")
+    parser.add_argument("--families", nargs="+", default=None, help="scene families (default: all registered)")
+    parser.add_argument("--n", type=int, default=64, help="images per family and lens (default %(default)s)")
+    parser.add_argument("--size", type=int, default=64, help="image side in pixels (default %(default)s)")
+    parser.add_argument("--fov", type=float, default=70.0, help="pinhole horizontal FOV in degrees (default %(default)s)")
+    parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
+    parser.add_argument("--seed", type=int, default=777, help="dataset seed; training sets use others (default %(default)s)")
+    parser.add_argument("--max-depth", type=float, default=80.0, help="ray-distance cap in metres (default %(default)s)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from tokenadapt.fisheye import KannalaBrandt, Pinhole
+    from tokenadapt.synthetic import load_sandbox_model
+    from tokenadapt.synthetic.scenes import FAMILIES
+
+    families = args.families or list(FAMILIES)
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise SystemExit(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
+    model = load_sandbox_model(args.weights)
+    lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
+    lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
+    print(f"model {args.weights or 'shipped sandbox'}, {args.n} images per family and lens, {args.size}x{args.size}, "
+          f"seed {args.seed}, cap {args.max_depth:g} m, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
+    results, t0 = {}, time.time()
+    for lens, camera in lenses.items():
+        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth) for f in families}
+        _print_table(lens, results[lens])
+    print(f"\n{time.time() - t0:.0f} s")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"args": vars(args), "results": results}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
