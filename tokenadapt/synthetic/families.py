@@ -41,7 +41,7 @@ def _look(b: SceneBuilder, outdoor: bool) -> dict:
     warm = b.uniform(-1, 1)  # < 0 cool, > 0 warm light
     look = {
         "light_color": (1.0 + 0.15 * warm, 1.0, 1.0 - 0.2 * warm),
-        "exposure": math.exp(b.uniform(math.log(0.6), math.log(1.6))),
+        "exposure": math.exp(b.uniform(math.log(0.7), math.log(2.0))),  # log-uniform; > 1 brightens dim rooms
     }
     if outdoor:
         zenith, horizon = b.choice(_SKIES)
@@ -300,7 +300,9 @@ def sample_tabletop(gen: torch.Generator) -> Scene:
         else:  # fruit and balls
             r = b.choice([0.03, 0.04, 0.06, 0.11])
             b.sphere([x, r, z], r, mat)
-    return _finish(b, cam, b.uniform(-180, 180), b.uniform(-45, 10), b.uniform(-12, 12), "tabletop", False, 0.08)
+    # Mostly looking down at the surface and its objects, sometimes across at the walls.
+    pitch = b.uniform(-60, -10) if b.uniform(0, 1) < 0.7 else b.uniform(-15, 15)
+    return _finish(b, cam, b.uniform(-180, 180), pitch, b.uniform(-12, 12), "tabletop", False, 0.08)
 
 
 SAMPLERS = {

@@ -161,19 +161,22 @@ class SceneBuilder:
         Samplers call it with the camera centre: a camera inside or against an object sees
         nothing else, and would render a degenerate image.
         """
-        p = torch.tensor(point, dtype=torch.float64)
+        px, py, pz = (float(c) for c in point)
 
-        def box_ok(lo, hi) -> bool:
-            lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
-            return float((p - p.clamp(lo, hi)).norm()) >= radius
+        def box_ok(lo, hi) -> bool:  # distance from the point to the box, 0 inside
+            gap = [max(lo[k] - c, 0.0, c - hi[k]) for k, c in enumerate((px, py, pz))]
+            return math.hypot(*gap) >= radius
+
+        def sphere_ok(center, r) -> bool:
+            return math.dist((px, py, pz), center) - r >= radius
 
         def cyl_ok(base, r, h) -> bool:
-            radial = math.hypot(p[0] - base[0], p[2] - base[2]) - r
-            vertical = max(base[1] - p[1], p[1] - base[1] - h, 0.0)
+            radial = math.hypot(px - base[0], pz - base[2]) - r
+            vertical = max(base[1] - py, py - base[1] - h, 0.0)
             return math.hypot(max(radial, 0.0), vertical) >= radius
 
         self.boxes = [b for b in self.boxes if box_ok(b[0], b[1])]
-        self.spheres = [s for s in self.spheres if float((p - torch.tensor(s[0], dtype=torch.float64)).norm()) - s[1] >= radius]
+        self.spheres = [s for s in self.spheres if sphere_ok(s[0], s[1])]
         self.cylinders = [c for c in self.cylinders if cyl_ok(c[0], c[1], c[2])]
 
     def build(self, origin, rotation, light_dir, ambient: float, family: str, sky: bool, **look) -> Scene:
