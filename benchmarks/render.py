@@ -88,16 +88,21 @@ def compare(args: argparse.Namespace) -> None:
         for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
             for row in _child(trees[name], args):
                 key = (row["family"], row["camera"])
-                if key not in best[name] or row["render"] > best[name][key]["render"]:
-                    best[name][key] = row
+                if key not in best[name]:
+                    best[name][key] = dict(row)
+                else:  # best of the rounds, each rate on its own: the least disturbed run
+                    best[name][key] = {k: max(v, row[k]) if isinstance(v, float) else v for k, v in best[name][key].items()}
     print(f"{args.size}x{args.size}, {args.n} scenes per row, {args.threads} thread(s), best of {args.rounds} "
           f"alternating rounds, load average {os.getloadavg()[0]:.2f}\n")
-    print("| family | camera | before render/s | after render/s | after/before | after total/s (with sampling) |")
-    print("|---|---|---|---|---|---|")
+    print("| family | camera | render/s before | after | after/before | render per CPU-s before | after | "
+          "after/before | after total/s (with sampling) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for key, row in best["after"].items():
         old = best["before"].get(key)
-        before, ratio = (f"{old['render']:.0f}", f"{row['render'] / old['render']:.2f}") if old else ("", "")
-        print(f"| {key[0]} | {key[1]} | {before} | {row['render']:.0f} | {ratio} | {row['total']:.0f} |")
+        cells = []
+        for rate in ("render", "cpu"):
+            cells += [f"{old[rate]:.0f}", f"{row[rate]:.0f}", f"{row[rate] / old[rate]:.2f}"] if old else ["", f"{row[rate]:.0f}", ""]
+        print(f"| {key[0]} | {key[1]} | {' | '.join(cells)} | {row['total']:.0f} |")
 
 
 def main() -> None:

@@ -215,7 +215,8 @@ def sample_terrain(gen: torch.Generator) -> Scene:
         r, a = b.uniform(10, 60), b.uniform(0, 2 * math.pi)
         d = r + b.uniform(10, 150)
         x, z = d * math.cos(a), d * math.sin(a)
-        b.sphere([x, ground(x, z) - r * b.uniform(0.5, 0.9), z], r, b.material(["grass", "rock", "noise_coarse", "leaves"], 0.5, _SCALES))
+        hill = b.material(["grass", "rock", "noise_coarse", "leaves"], 0.5, _SCALES)
+        b.sphere([x, ground(x, z) - r * b.uniform(0.5, 0.9), z], r, hill)
     for _ in range(int(torch.randint(3, 25, (), generator=gen))):
         d, a = 3 + 40 * b.uniform(0, 1) ** 2, b.uniform(0, 2 * math.pi)
         x, z = d * math.cos(a), d * math.sin(a)
@@ -241,7 +242,8 @@ def _car(b: SceneBuilder, x: float, z: float, along_z: bool) -> None:
     b.box([x - sx / 2, 0.2, z - sz / 2], [x + sx / 2, 0.2 + h, z + sz / 2], mat)
     if cab_h > 0:
         cx, cz = (sx * 0.9, sz * 0.5) if along_z else (sx * 0.5, sz * 0.9)
-        b.box([x - cx / 2, 0.2 + h, z - cz / 2], [x + cx / 2, 0.2 + h + cab_h, z + cz / 2], b.material(["facade_glass", "noise_fine"], 0.2))
+        glass = b.material(["facade_glass", "noise_fine"], 0.2)
+        b.box([x - cx / 2, 0.2 + h, z - cz / 2], [x + cx / 2, 0.2 + h + cab_h, z + cz / 2], glass)
 
 
 def sample_town(gen: torch.Generator) -> Scene:
@@ -259,8 +261,9 @@ def sample_town(gen: torch.Generator) -> Scene:
             while along < 110:  # buildings along the z street
                 size, storeys = b.uniform(8, 25), int(torch.randint(1, 12, (), generator=gen))
                 bx, bz = qx * (road + walk + b.uniform(0, 3)), qz * along
-                b.box([min(bx, bx + qx * 15), 0.0, min(bz, bz + qz * size)], [max(bx, bx + qx * 15), 3.0 * storeys, max(bz, bz + qz * size)],
-                      b.material(["facade", "facade_glass", "brick_photo", "bricks", "grid", "noise_coarse"], 0.5, _SCALES))
+                facade = b.material(["facade", "facade_glass", "brick_photo", "bricks", "grid", "noise_coarse"], 0.5, _SCALES)
+                b.box([min(bx, bx + qx * 15), 0.0, min(bz, bz + qz * size)],
+                      [max(bx, bx + qx * 15), 3.0 * storeys, max(bz, bz + qz * size)], facade)
                 along += size + b.uniform(0, 3)
             for k in range(int(torch.randint(0, 4, (), generator=gen))):  # trees and lamps on the pavement
                 zt = qz * b.uniform(road + 2, 60)
