@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import default_weights_path
 from tokenadapt_lab.sandbox_train import SandboxTrainConfig, train_sandbox
 
@@ -28,14 +29,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-images", type=int, default=defaults.train_images, help="renders in the fixed training set")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--families", nargs="+", default=None,
+                        help="scene families to train on (default: room street); 'all' for every registered family")
+    parser.add_argument("--hold-out", nargs="+", default=None, metavar="FAMILY",
+                        help="train on every family but these (leave-one-family-out)")
+    parser.add_argument("--fov-range", type=float, nargs=2, default=defaults.pinhole_fov_range, metavar=("LOW", "HIGH"),
+                        help="pinhole horizontal FOV range in degrees (default %(default)s)")
+    parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the shipped model's)")
+    parser.add_argument("--depth", type=int, default=None, help="ViT blocks (default: the shipped model's)")
+    parser.add_argument("--heads", type=int, default=None, help="attention heads")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
     parser.add_argument("--out", type=Path, default=default_weights_path(), help="weights file (default %(default)s)")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
+    families = None
+    if args.hold_out:
+        families = families_except(args.hold_out)
+    elif args.families:
+        families = family_names() if args.families == ["all"] else tuple(args.families)
+    model = defaults.model
+    if args.embed_dim or args.depth or args.heads:
+        depth = args.depth or model.depth
+        model = dataclasses.replace(model, embed_dim=args.embed_dim or model.embed_dim, depth=depth,
+                                    num_heads=args.heads or model.num_heads,
+                                    taps=tuple(round((i + 1) * depth / 4) - 1 for i in range(4)))
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
-                              batch_size=args.batch_size, seed=args.seed)
+                              batch_size=args.batch_size, seed=args.seed, families=families,
+                              pinhole_fov_range=tuple(args.fov_range), model=model)
     t0 = time.time()
     _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out)
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "

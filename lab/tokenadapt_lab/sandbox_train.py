@@ -31,7 +31,8 @@ class SandboxTrainConfig:
 
     seed: int = 0
     image_size: int = 64  # 64 px keeps a step at 0.4-0.8 s on one shared CPU core
-    train_images: int = 10000  # rendered once, half rooms, half streets
+    train_images: int = 10000  # rendered once, the families in turn
+    families: tuple[str, ...] | None = None  # scene families to train on; None: rooms and streets (the first recipe)
     val_images: int = 128  # held-out pinhole renders scored during training
     pinhole_fov_range: tuple[float, float] = (50.0, 80.0)  # pinhole horizontal FOV range
     steps: int = 4000
@@ -90,7 +91,7 @@ def _render_set(cfg: SandboxTrainConfig, n: int, seed: int, progress: bool) -> d
     from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
 
     camera = random_pinhole(cfg.image_size, cfg.image_size, cfg.pinhole_fov_range)
-    return SyntheticDepthDataset("mixed", camera, n, seed=seed).stack(progress=progress)
+    return SyntheticDepthDataset("mixed", camera, n, seed=seed, families=cfg.families).stack(progress=progress)
 
 
 def train_sandbox(
@@ -118,7 +119,8 @@ def train_sandbox(
     t0 = time.time()
     train = _render_set(cfg, cfg.train_images, seed=1000 + cfg.seed, progress=progress)
     val = _render_set(cfg, cfg.val_images, seed=2000 + cfg.seed, progress=False)
-    log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images in {time.time() - t0:.0f} s")
+    log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
+        f"in {time.time() - t0:.0f} s")
 
     model = SandboxDepthModel(cfg.model)
     log(f"model: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")

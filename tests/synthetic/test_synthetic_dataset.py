@@ -41,7 +41,7 @@ def test_scenes_are_deterministic_by_seed_and_vary():
 def test_texture_bank_covers_every_texture_in_range():
     bank = texture_bank()
     assert bank.names == tuple(TEXTURES) and bank.world_size.shape == (len(TEXTURES),)
-    assert 0 <= float(bank.atlas.min()) and float(bank.atlas.max()) <= 1
+    assert float(bank.atlas.min()) >= 0 and float(bank.atlas.max()) <= 1
     with pytest.raises(ValueError, match="unknown texture"):
         bank.index("marble")
 

@@ -50,7 +50,7 @@ def surface_distance(scene, x: torch.Tensor) -> torch.Tensor:
 def check_render(scene, rays: torch.Tensor, ok: torch.Tensor) -> None:
     """The documented invariants of a render, checked against the scene's geometry."""
     out = render(scene, rays, ok)
-    assert torch.isfinite(out.rgb).all() and 0 <= float(out.rgb.min()) and float(out.rgb.max()) <= 1
+    assert torch.isfinite(out.rgb).all() and float(out.rgb.min()) >= 0 and float(out.rgb.max()) <= 1
     assert torch.isfinite(out.raydist).all() and torch.isfinite(out.zdepth).all()
     assert bool((out.raydist[out.hit] > 0).all()) and bool((out.raydist[~out.hit] == 0).all())
     assert bool((out.valid == (out.hit & (out.zdepth > 0))).all())

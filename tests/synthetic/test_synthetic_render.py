@@ -69,7 +69,7 @@ def test_zdepth_is_raydist_times_ray_z(family):
     out = render(sample_scene(family, 5), rays, ok)
     torch.testing.assert_close(out.zdepth, out.raydist * rays[..., 2])
     assert bool((out.raydist[out.hit] > 0).all())
-    assert out.rgb.shape == (3, 33, 33) and 0 <= float(out.rgb.min()) and float(out.rgb.max()) <= 1
+    assert out.rgb.shape == (3, 33, 33) and float(out.rgb.min()) >= 0 and float(out.rgb.max()) <= 1
 
 
 def test_street_sky_is_visible_but_invalid():

@@ -1,7 +1,7 @@
 """The synthetic world and the sandbox depth model.
 
 No machine of this project can download a depth model or a fisheye dataset, so claims that
-calibration tokens help are measured here: procedural rooms and streets, ray-cast through any
+calibration tokens help are measured here: procedural scene families (rooms, streets, corridors, terrain, ...), ray-cast through any
 camera of ``tokenadapt.fisheye`` (true fisheye renders, never warps of perspective images), and a
 small DPT trained on pinhole renders only. Importing it registers nothing: the sandbox model
 tells the core where its blocks are (``calibration_token_blocks``). The experiment harness and
@@ -13,7 +13,8 @@ the sandbox trainer are the lab's (``tokenadapt_lab``), not the library's.
 (torch.Size([3, 32, 32]), torch.bool)
 """
 
-from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
+from tokenadapt.synthetic.dataset import SyntheticDepthDataset, families_except, random_pinhole
+from tokenadapt.synthetic.primitives import SceneBuilder
 from tokenadapt.synthetic.raycast import RenderOutput, camera_rays, render, render_camera
 from tokenadapt.synthetic.sandbox import (
     SandboxConfig,
@@ -22,21 +23,38 @@ from tokenadapt.synthetic.sandbox import (
     load_sandbox_model,
     save_sandbox_model,
 )
-from tokenadapt.synthetic.scenes import Scene, camera_pose, sample_room, sample_scene, sample_street
-from tokenadapt.synthetic.textures import TEXTURES, texture_bank
+from tokenadapt.synthetic.scenes import (
+    FAMILIES,
+    Scene,
+    camera_pose,
+    family_names,
+    register_family,
+    sample_room,
+    sample_scene,
+    sample_street,
+)
+from tokenadapt.synthetic.textures import NOISE, PHOTOS, PROCEDURAL, TEXTURES, texture_bank
 
 __all__ = [
+    "FAMILIES",
+    "NOISE",
+    "PHOTOS",
+    "PROCEDURAL",
+    "TEXTURES",
     "RenderOutput",
     "SandboxConfig",
     "SandboxDepthModel",
     "Scene",
+    "SceneBuilder",
     "SyntheticDepthDataset",
-    "TEXTURES",
     "camera_pose",
     "camera_rays",
     "default_weights_path",
+    "families_except",
+    "family_names",
     "load_sandbox_model",
     "random_pinhole",
+    "register_family",
     "render",
     "render_camera",
     "sample_room",

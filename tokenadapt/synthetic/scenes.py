@@ -23,7 +23,7 @@ can learn, and that a fisheye lens distorts. Scene primitives are described in
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
