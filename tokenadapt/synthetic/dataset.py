@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Union
 
 import torch
 from torch.utils.data import Dataset
@@ -13,7 +12,7 @@ from tokenadapt.synthetic.scenes import FAMILIES, sample_scene
 
 __all__ = ["CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole"]
 
-CameraSpec = Union[object, Callable[[torch.Generator], object]]
+CameraSpec = object | Callable[[torch.Generator], object]
 """A ``tokenadapt.fisheye`` camera, or a function that draws one from a generator."""
 
 

@@ -265,7 +265,7 @@ def sample_town(gen: torch.Generator) -> Scene:
                 b.box([min(bx, bx + qx * 15), 0.0, min(bz, bz + qz * size)],
                       [max(bx, bx + qx * 15), 3.0 * storeys, max(bz, bz + qz * size)], facade)
                 along += size + b.uniform(0, 3)
-            for k in range(int(torch.randint(0, 4, (), generator=gen))):  # trees and lamps on the pavement
+            for _k in range(int(torch.randint(0, 4, (), generator=gen))):  # trees and lamps on the pavement
                 zt = qz * b.uniform(road + 2, 60)
                 if b.uniform(0, 1) < 0.5:
                     _tree(b, qx * (road + 0.8), 0.15, zt, b.uniform(0.6, 1.4))

@@ -209,7 +209,7 @@ def _prepared(rays: torch.Tensor, ray_valid: torch.Tensor):
     in-place version counters, so a new or modified tensor is never served stale results.
     """
     versions = (rays._version, ray_valid._version)
-    for i, (r, v, ver, out) in enumerate(_PREPARED):
+    for _i, (r, v, ver, out) in enumerate(_PREPARED):
         if r is rays and v is ray_valid and ver == versions:
             return out
     unit = rays.float()
