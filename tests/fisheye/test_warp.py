@@ -135,3 +135,54 @@ def test_invalid_pixels_get_fill_and_borders_replicate(mode):
     out, valid = WarpGrid(src, edge).apply(x, "bilinear")  # shifted 0.4 px: the first column reads u = -0.4
     assert valid[:, :, 0].all()
     torch.testing.assert_close(out[..., 0], x[..., 0], rtol=1e-5, atol=1e-5)
+
+
+def _yaw(deg: float, dtype=torch.float64) -> torch.Tensor:
+    a = math.radians(deg)
+    return torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]], dtype=dtype)
+
+
+def test_rotation_identity_matches_the_shared_axis_grid():
+    src = Pinhole.from_fov(70.0, 24, 20).to(dtype=torch.float64)
+    dst = KannalaBrandt.equidistant(150.0, 24, 20).to(dtype=torch.float64)
+    plain, turned = WarpGrid(src, dst), WarpGrid(src, dst, torch.eye(3, dtype=torch.float64))
+    assert torch.equal(plain.valid, turned.valid)
+    torch.testing.assert_close(turned.pixels[turned.valid], plain.pixels[plain.valid], atol=1e-6, rtol=0)
+
+
+def test_rotation_moves_the_axis_where_trigonometry_says():
+    # A pinhole looking 20 degrees to the right of another: its centre pixel reads the source at
+    # cx + f * tan(20 deg) (written here from the pinhole formula, not from the library).
+    cam = Pinhole.from_fov(90.0, 41, 41).to(dtype=torch.float64)
+    grid = WarpGrid(cam, cam, _yaw(20.0))
+    f = 20.5 / math.tan(math.radians(45.0))
+    u, v = grid.pixels[20, 20].tolist()
+    assert u == pytest.approx(20.0 + f * math.tan(math.radians(20.0)), abs=1e-6) and v == pytest.approx(20.0, abs=1e-9)
+
+
+def test_rotated_synthesis_and_undo_round_trip():
+    src = Pinhole.from_fov(70.0, 32, 32)
+    fish = KannalaBrandt.equidistant(180.0, 32, 32)
+    rot = torch.stack([_yaw(40.0, torch.float32), _yaw(-40.0, torch.float32)])  # (2, 3, 3)
+    images = torch.linspace(0, 1, 32).expand(2, 3, 32, 32).contiguous()
+    out, valid = perspective_to_fisheye(images, src, fish, rotation=rot)
+    # the fisheye looks 40 degrees right of the source, so the source lands left of its axis (and
+    # right of it for the -40 degree sample)
+    assert valid[0, :, :16].sum() > 2 * valid[0, :, 16:].sum()
+    assert valid[1, :, 16:].sum() > 2 * valid[1, :, :16].sum()
+    back, back_valid = fisheye_to_perspective(out, fish, src, rotation=rot.transpose(-1, -2), valid=valid)
+    inner = back_valid & (torch.arange(32) > 2) & (torch.arange(32) < 29)[:, None]
+    assert inner.sum() > 100
+    err = (back[:, 0][inner] - images[:, 0][inner]).abs()
+    assert err.median() < 0.005 and (err < 0.03).float().mean() > 0.95  # resampled twice; edges blur
+
+
+def test_bad_rotations_are_refused():
+    cam = Pinhole.from_fov(60.0, 8, 8)
+    with pytest.raises(ValueError, match=r"expected \(3, 3\) or \(B, 3, 3\)"):
+        WarpGrid(cam, cam, torch.eye(4))
+    with pytest.raises(ValueError, match="not orthonormal"):
+        WarpGrid(cam, cam, 2 * torch.eye(3))
+    two = sample_fisheye_cameras(2, cam, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="3 matrices for a batch of 2"):
+        WarpGrid(cam, two, torch.eye(3).expand(3, 3, 3))

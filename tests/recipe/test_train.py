@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 
@@ -110,7 +111,8 @@ class _ImagesOnly(torch.utils.data.Dataset):
         return self.data[i][0]
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(loss="l1", loss_frame="fisheye", mode="single")])
+@pytest.mark.parametrize("kw", [dict(), dict(loss="l1", loss_frame="fisheye", mode="single"),
+                                dict(loss_depth="raydist", axis_tilt=(20.0, 60.0), camera_kind="fov")])
 def test_resume_is_exact(tmp_path, kw):
     data = _ImagesOnly(TensorDataset(_images(8)))
     straight = train_tokens(tiny_depth_model(), data, tmp_path / "a", _cfg(**kw), progress=False)
@@ -227,3 +229,38 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     a = ta.read_token_file(straight.tokens_path)[1]["default"]
     b = ta.read_token_file(resumed.tokens_path)[1]["default"]
     assert torch.equal(a, b)
+
+
+def test_periphery_options_are_validated():
+    with pytest.raises(ValueError, match="z-depth changes under that rotation"):
+        TrainConfig(axis_tilt=(0.0, 40.0))
+    with pytest.raises(ValueError, match=r"axis_tilt=\(50.0, 10.0\)"):
+        TrainConfig(axis_tilt=(50.0, 10.0), loss_depth="raydist")
+    with pytest.raises(ValueError, match="loss_depth='inverse'"):
+        TrainConfig(loss_depth="inverse")
+    assert TrainConfig(axis_tilt=(30.0, 60.0), loss_depth="raydist").axis_tilt == (30.0, 60.0)
+
+
+def test_axis_rotations_turn_the_source_axis_by_the_drawn_angle(tmp_path):
+    from tokenadapt.recipe import TrainingRun
+
+    cfg = _cfg(loss_depth="raydist", axis_tilt=(30.0, 60.0))
+    run = TrainingRun(tiny_depth_model(), [None] * 8, cfg, tmp_path)
+    try:
+        rot = run.axis_rotations(64, torch.Generator().manual_seed(0)).double()  # (64, 3, 3)
+        eye = torch.eye(3, dtype=torch.float64).expand(64, 3, 3)
+        torch.testing.assert_close(rot @ rot.transpose(1, 2), eye, atol=1e-6, rtol=0)
+        axis = rot.transpose(1, 2)[:, :, 2]  # where the source's axis lies in the fisheye's frame
+        angle = torch.rad2deg(torch.acos(axis[:, 2].clamp(-1, 1)))
+        assert angle.min() >= 30.0 - 1e-4 and angle.max() <= 60.0 + 1e-4
+        azimuth = torch.atan2(axis[:, 1], axis[:, 0])
+        assert azimuth.max() - azimuth.min() > 4.0  # every direction, not one
+        # cos of the source pixels' angles: 1 at the centre, the pinhole formula at a corner
+        h, w = cfg.size
+        f = (w / 2) / math.tan(math.radians(cfg.source_fov) / 2)
+        corner = math.cos(math.atan(math.hypot((w - 1) / 2, (h - 1) / 2) / f))
+        assert run.source_cos.max() == pytest.approx(1.0, abs=1e-3)
+        assert float(run.source_cos[0, 0]) == pytest.approx(corner, abs=1e-5)
+        assert TrainingRun(tiny_depth_model(), [None] * 8, _cfg(), tmp_path / "b").axis_rotations(4, torch.Generator()) is None
+    finally:
+        run.close()

@@ -62,20 +62,26 @@ class WarpGrid:
     (torch.Size([2, 3, 48, 64]), torch.Size([2, 48, 64]))
     """
 
-    def __init__(self, src: Camera, dst: Camera) -> None:
+    def __init__(self, src: Camera, dst: Camera, rotation: torch.Tensor | None = None) -> None:
         for name, cam in (("src", src), ("dst", dst)):
             if not isinstance(cam, Camera):
                 raise TypeError(f"{name} has type {type(cam).__name__}; expected a tokenadapt.fisheye Camera")
         if src.batch_shape and dst.batch_shape and src.batch_shape != dst.batch_shape:
             raise ValueError(f"src holds a batch of {src.batch_shape[0]} cameras and dst of "
                              f"{dst.batch_shape[0]}; give both the same B, or one unbatched camera")
+        rotation = _check_rotation(rotation, src.batch_shape or dst.batch_shape)
+        if rotation is not None and not (src.batch_shape or dst.batch_shape) and rotation.ndim == 3:
+            self.batch_shape: tuple[int, ...] = (rotation.shape[0],)
+        else:
+            self.batch_shape = src.batch_shape or dst.batch_shape
         self.src_size, self.dst_size = (src.width, src.height), (dst.width, dst.height)
-        self.batch_shape = src.batch_shape or dst.batch_shape
         self._cameras = (src, dst)  # immutable; kept to rebuild ``pixels`` on request
+        self._rotation = rotation
         self._pixels: torch.Tensor | None = None
-        fast = radial_grid(src, dst, normalized=True)  # a 1-D table per camera pair, ~1e-8 px from per-pixel maps
+        # The 1-D table needs both cameras on one optical axis; a rotation takes the per-pixel path.
+        fast = radial_grid(src, dst, normalized=True) if rotation is None else None
         if fast is None:
-            pixels, in_model = _per_pixel_map(src, dst)
+            pixels, in_model = _per_pixel_map(src, dst, rotation)
             self._pixels = pixels
             scale = torch.tensor([2 / src.width, 2 / src.height], dtype=pixels.dtype, device=pixels.device)
             offset = torch.tensor([1 / src.width - 1, 1 / src.height - 1], dtype=pixels.dtype, device=pixels.device)
@@ -100,8 +106,8 @@ class WarpGrid:
         ``cv2.fisheye.initUndistortRectifyMap``'s maps; computed on first use. Where ``valid`` is False the
         values mean nothing (NaN on the radial path)."""
         if self._pixels is None:
-            fast = radial_grid(*self._cameras)
-            self._pixels = (_per_pixel_map(*self._cameras) if fast is None else fast)[0]
+            fast = radial_grid(*self._cameras) if self._rotation is None else None
+            self._pixels = (_per_pixel_map(*self._cameras, self._rotation) if fast is None else fast)[0]
         return self._pixels
 
     def apply(self, x: torch.Tensor, mode: Mode = "bilinear", valid: torch.Tensor | None = None,
@@ -186,22 +192,48 @@ def all_true(mask: torch.Tensor) -> bool:
     return mask.numel() == 0 or bool(mask.view(torch.uint8).amin())
 
 
-def _per_pixel_map(src: Camera, dst: Camera) -> tuple[torch.Tensor, torch.Tensor]:
-    """``src.project(dst.unproject(...))`` at every ``dst`` pixel: ``(B?, H, W, 2)`` pixels and validity."""
+def _check_rotation(rotation: torch.Tensor | None, batch: tuple[int, ...]) -> torch.Tensor | None:
+    if rotation is None:
+        return None
+    if not isinstance(rotation, torch.Tensor) or rotation.shape[-2:] != (3, 3) or rotation.ndim not in (2, 3):
+        shape = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
+        raise ValueError(f"rotation has shape {shape}; expected (3, 3) or (B, 3, 3) rotation matrices")
+    if rotation.ndim == 3 and batch and rotation.shape[0] != batch[0]:
+        raise ValueError(f"rotation holds {rotation.shape[0]} matrices for a batch of {batch[0]} cameras")
+    eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
+    if not torch.allclose(rotation @ rotation.transpose(-1, -2), eye.expand_as(rotation), atol=1e-4):
+        raise ValueError("rotation is not orthonormal (R @ R.T != I); pass rotation matrices")
+    return rotation
+
+
+def _per_pixel_map(src: Camera, dst: Camera, rotation: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``src.project(R @ dst.unproject(...))`` at every ``dst`` pixel: ``(B?, H, W, 2)`` pixels and validity."""
     rays, valid = pixel_rays(dst)  # (B?, H, W, 3)
-    if src.batch_shape and not dst.batch_shape:
+    if rotation is not None:
+        r = rotation.to(rays)
+        if r.ndim == 3 and rays.ndim == 3:
+            rays, valid = rays.expand(r.shape[:1] + rays.shape), valid.expand(r.shape[:1] + valid.shape)
+        rays = torch.einsum("...ij,...hwj->...hwi", r, rays)  # dst-frame rays in src's frame
+    if src.batch_shape and rays.ndim == 3:
         rays, valid = rays.expand(src.batch_shape + rays.shape), valid.expand(src.batch_shape + valid.shape)
     pixels, in_model = src.project(rays)  # (B?, H, W, 2)
     return pixels, valid & in_model
 
 
-def warp_grid(src: Camera, dst: Camera) -> WarpGrid:
+def warp_grid(src: Camera, dst: Camera, rotation: torch.Tensor | None = None) -> WarpGrid:
     """The ``WarpGrid`` from ``src`` to ``dst``, from a small cache keyed by the two camera objects.
+
+    Args:
+        src: the camera of the images to read.
+        dst: the camera of the frame to fill.
+        rotation: optional ``(3, 3)`` or ``(B, 3, 3)`` rotation taking ``dst``-frame rays into
+            ``src``'s frame (the cameras share a centre; their optical axes differ). Not cached.
 
     Cameras whose parameters require gradients are not cached.
     """
-    if any(p.requires_grad for cam in (src, dst) for p in cam.params().values()):
-        return WarpGrid(src, dst)
+    if rotation is not None or any(p.requires_grad for cam in (src, dst) for p in cam.params().values()):
+        return WarpGrid(src, dst, rotation)
     key = (id(src), id(dst))
     hit = _cache.get(key)
     if hit is not None and hit[0]() is src and hit[1]() is dst:
@@ -215,8 +247,8 @@ def warp_grid(src: Camera, dst: Camera) -> WarpGrid:
 
 
 def perspective_to_fisheye(images: torch.Tensor, src: Camera, dst: Camera, *, mode: Mode = "bilinear",
-                           valid: torch.Tensor | None = None, fill: float = 0.0
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+                           valid: torch.Tensor | None = None, fill: float = 0.0,
+                           rotation: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``T``: synthesize fisheye images from perspective ones.
 
     Args:
@@ -226,6 +258,8 @@ def perspective_to_fisheye(images: torch.Tensor, src: Camera, dst: Camera, *, mo
         mode: ``"bilinear"`` (default), ``"nearest"`` or ``"masked_bilinear"``.
         valid: optional ``(B, H, W)`` or ``(H, W)`` mask of trusted source pixels.
         fill: value of the invalid output pixels.
+        rotation: optional ``(3, 3)`` / ``(B, 3, 3)``: fisheye-frame rays into the source's frame, so
+            the fisheye looks elsewhere than the source (its content lands off the fisheye's axis).
 
     Returns:
         ``(images, valid)``: ``(B, C, H', W')`` or ``(C, H', W')`` in ``dst``'s frame, and the mask of
@@ -234,13 +268,13 @@ def perspective_to_fisheye(images: torch.Tensor, src: Camera, dst: Camera, *, mo
     unbatched = isinstance(images, torch.Tensor) and images.ndim == 3
     if unbatched:
         images, valid = images[None], None if valid is None else valid[None]
-    out, ok = warp_grid(src, dst).apply(images, mode, valid, fill)
+    out, ok = warp_grid(src, dst, rotation).apply(images, mode, valid, fill)
     return (out[0], ok[0]) if unbatched else (out, ok)
 
 
 def fisheye_to_perspective(maps: torch.Tensor, src: Camera, dst: Camera, *, mode: Mode = "masked_bilinear",
-                           valid: torch.Tensor | None = None, fill: float = 0.0
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+                           valid: torch.Tensor | None = None, fill: float = 0.0,
+                           rotation: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``T^-1``: bring maps predicted on fisheye images (e.g. depth) back to the perspective frame.
 
     Gradients flow to ``maps`` (not to the cameras through the cached grid).
@@ -252,6 +286,8 @@ def fisheye_to_perspective(maps: torch.Tensor, src: Camera, dst: Camera, *, mode
         mode: ``"masked_bilinear"`` (default), ``"nearest"`` or ``"bilinear"``.
         valid: optional ``(B, H, W)`` mask of trusted values, e.g. ``perspective_to_fisheye``'s.
         fill: value of the invalid output pixels.
+        rotation: optional ``(3, 3)`` / ``(B, 3, 3)``: perspective-frame rays into the fisheye's frame
+            (the transpose of the one given to ``perspective_to_fisheye``).
 
     Returns:
         ``(maps, valid)`` in ``dst``'s frame, with the layout of the input, and ``(B, H', W')``.
@@ -266,5 +302,5 @@ def fisheye_to_perspective(maps: torch.Tensor, src: Camera, dst: Camera, *, mode
     squeeze = isinstance(maps, torch.Tensor) and maps.ndim == 3
     if squeeze:
         maps = maps[:, None]
-    out, ok = warp_grid(src, dst).apply(maps, mode, valid, fill)
+    out, ok = warp_grid(src, dst, rotation).apply(maps, mode, valid, fill)
     return (out[:, 0] if squeeze else out), ok

@@ -25,7 +25,7 @@ __all__ = ["DEFAULT_SOURCE_FOV", "TrainConfig", "option"]
 # better; the paper trains on NYUv2 / Hypersim / Waymo front cameras, 55-65 degrees wide.
 DEFAULT_SOURCE_FOV = 60.0
 
-_TUPLES = ("betas", "size", "layers", "coeff_range", "fov_range")
+_TUPLES = ("betas", "size", "layers", "coeff_range", "fov_range", "axis_tilt")
 
 
 def option(default: Any, help: str, *, flag: str | None = None, aliases: tuple[str, ...] = (),
@@ -59,6 +59,12 @@ class TrainConfig:
     loss: LossKind = option("log_l1", "log_l1 (paper Eq. 3) or l1")
     loss_frame: Literal["perspective", "fisheye"] = option(
         "perspective", "compare in the perspective frame (undo the warp; paper) or warp the teacher to fisheye")
+    loss_depth: Literal["zdepth", "raydist"] = option(
+        "zdepth", "what the undo loss compares: the teacher's prediction as is (paper), or converted to inverse "
+        "ray distance with the source intrinsics (a relative model's shift is taken as 0)")
+    axis_tilt: tuple[float, float] = option(
+        (0.0, 0.0), "fisheye axis turned from the source's by an angle uniform in LOW..HIGH degrees (random "
+        "direction), so perspective content reaches the fisheye periphery; needs --loss-depth raydist")
     supervised: bool = option(False, "ground-truth depth as the target (needs a dataset with depth)")
     method: Literal["tokens", "finetune"] = option("tokens", "tokens, or finetune: the full fine-tuning baseline")
     source_fov: float = option(DEFAULT_SOURCE_FOV, "horizontal FOV (degrees) of the perspective training images")
@@ -101,6 +107,13 @@ class TrainConfig:
         if not 0 < self.source_fov < 180:
             raise ValueError(f"source_fov={self.source_fov!r}; expected a pinhole FOV in (0, 180) degrees")
         self._check_range("fov_range", self.fov_range, 0.0, 360.0)
+        self._check_range("axis_tilt", self.axis_tilt, 0.0, 179.0)
+        if self.loss_depth not in ("zdepth", "raydist"):
+            raise ValueError(f"loss_depth={self.loss_depth!r}; use one of ['zdepth', 'raydist']")
+        if self.axis_tilt[1] > 0 and self.loss_depth != "raydist":
+            raise ValueError(
+                f"axis_tilt={tuple(self.axis_tilt)!r} turns the fisheye away from the source, and z-depth changes "
+                "under that rotation; use loss_depth='raydist' (ray distance does not), or axis_tilt=(0, 0)")
         self._check_range("coeff_range", self.coeff_range, -math.inf, math.inf)
         if len(self.size) != 2 or not all(isinstance(s, int) and s > 0 for s in self.size):
             raise ValueError(f"size={self.size!r}; expected (height, width) in pixels, e.g. (518, 518)")

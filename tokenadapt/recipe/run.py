@@ -31,7 +31,13 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
 from tokenadapt.attach import add_calibration_tokens
-from tokenadapt.fisheye import Pinhole, fisheye_to_perspective, perspective_to_fisheye, sample_fisheye_cameras
+from tokenadapt.fisheye import (
+    Pinhole,
+    fisheye_to_perspective,
+    perspective_to_fisheye,
+    pixel_rays,
+    sample_fisheye_cameras,
+)
 from tokenadapt.models.base import DepthAdapter
 from tokenadapt.recipe.align import fit_scale_shift
 from tokenadapt.recipe.config import TrainConfig
@@ -73,6 +79,8 @@ class TrainingRun:
         # sampler, float32 on the model's device for the warps (built once, not per step).
         self.source_cpu = Pinhole.from_fov(cfg.source_fov, width, height).to(device="cpu", dtype=torch.float64)
         self.source = self.source_cpu.to(adapter.device, torch.float32)
+        # cos of each source pixel's angle from the axis: z = r cos(angle), so 1/r = cos(angle) / z.
+        self.source_cos = pixel_rays(self.source_cpu)[0][..., 2].to(adapter.device, torch.float32)  # (H, W)
         self.model = adapter.model
         if cfg.method == "tokens":
             tokens = get_calibration_tokens(self.model)
@@ -174,21 +182,46 @@ class TrainingRun:
             kind=self.cfg.camera_kind, coeff_range=self.cfg.coeff_range, fov_range=self.cfg.fov_range, fit=self.cfg.fit,
         ).to(images.device, torch.float32)
         source = self.source
-        fisheye, fish_valid = perspective_to_fisheye(images, source, cameras)  # (B, 3, H, W), (B, H, W)
+        # fisheye-frame rays into the source's frame (None: one shared axis, the paper's synthesis)
+        turn = self.axis_rotations(images.shape[0], gen)
+        back = None if turn is None else turn.transpose(-1, -2)
+        fisheye, fish_valid = perspective_to_fisheye(images, source, cameras, rotation=turn)  # (B, 3, H, W), (B, H, W)
         with torch.no_grad(), self._autocast():
             if self.teacher_cache is None:
                 teacher = self._teacher_predict(images)  # (B, H, W)
             else:  # keyed by the loader's tensor, so a CUDA run hashes no device copy
                 teacher = self.teacher_cache.predict(images, self._teacher_predict, key_images=raw)
         target = self._target(batch, images, teacher)
+        if self.cfg.loss_depth == "raydist":  # inverse z-depth -> inverse ray distance, invariant to the turn
+            target = target * self.source_cos
         with self._autocast():
             student = self.adapter(fisheye).float()  # (B, H, W), fisheye frame
         if self.cfg.loss_frame == "perspective":
-            pred, valid = fisheye_to_perspective(student, cameras, source, valid=fish_valid)
+            pred, valid = fisheye_to_perspective(student, cameras, source, valid=fish_valid, rotation=back)
         else:
-            target, t_valid = perspective_to_fisheye(target[:, None], source, cameras, mode="nearest")
+            target, t_valid = perspective_to_fisheye(target[:, None], source, cameras, mode="nearest", rotation=turn)
             target, pred, valid = target[:, 0], student, fish_valid & t_valid
         return masked_loss(pred, target, valid, self.cfg.loss)
+
+    def axis_rotations(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
+        """``(n, 3, 3)`` rotations taking fisheye-frame rays into the source's frame, or None (no turn).
+
+        The source's axis lands at an angle uniform in ``axis_tilt`` from the fisheye's, in a uniformly
+        random direction: ``R.T @ e_z = (sin t cos p, sin t sin p, cos t)`` (Rodrigues about ``(-sin p, cos p, 0)``).
+        Drawn after the cameras from the same stream, only when a turn is asked for (default runs unchanged).
+        """
+        lo, hi = self.cfg.axis_tilt
+        if hi <= 0:
+            return None
+        t = torch.deg2rad(lo + (hi - lo) * torch.rand(n, generator=gen, dtype=torch.float64))
+        p = 2 * math.pi * torch.rand(n, generator=gen, dtype=torch.float64)
+        k = torch.stack([-torch.sin(p), torch.cos(p), torch.zeros_like(p)], -1)  # (n, 3) unit axes
+        kx = torch.zeros(n, 3, 3, dtype=torch.float64)
+        kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+        kx = kx - kx.transpose(1, 2)  # the cross-product matrix [k]x
+        eye = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
+        r_t = eye + torch.sin(t)[:, None, None] * kx + (1 - torch.cos(t))[:, None, None] * (kx @ kx)
+        return r_t.transpose(1, 2).to(self.source.device, torch.float32)
 
     def train_step(self, batch: Any) -> float:
         if self.cfg.method == "finetune":
