@@ -14,6 +14,15 @@ unaffected by what else the process holds).
     python benchmarks/overhead.py                 # DA-V2-S and -B at 518x518 (~5 min on 2 CPU cores)
     python benchmarks/overhead.py --all           # every model x (518x518, 462x616, 700x700); hours on CPU
     python benchmarks/overhead.py --models da2-l --sizes 518x518 --rounds 4
+
+On a CUDA device (`--device cuda`, the default when one is visible) the same three variants run
+on two copies of the model (one untouched, one with tokens, so switching never recompiles), after
+warm-up, each forward timed with CUDA events, in fp32 and bf16, eager and `torch.compile`d; the
+peak memory of a forward is `torch.cuda.max_memory_allocated` after `reset_peak_memory_stats`, and
+the compiled runs report the graph breaks of each variant (`torch._dynamo.explain`) and any
+recompile while timed.
+
+    python benchmarks/overhead.py --device cuda --models da2-s da2-l dpt-l --batch 1 8 --rounds 30
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import os
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -31,6 +41,8 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop, sdpa_f
 
 import tokenadapt as ta
 from tokenadapt.models import adapter_for
+import devices  # devices.cuda_time_ms / cuda_peak_bytes: the GPU calls, one place to replace in tests
+from devices import check_device, compiled_graphs, default_device, gpu_name, markdown_table, size_arg
 
 aten = torch.ops.aten
 SDPA_CPU = aten._scaled_dot_product_flash_attention_for_cpu
@@ -53,13 +65,22 @@ PAPER_SIZES = [(518, 518), (462, 616), (700, 700)]
 VARIANTS = ("base", "off", "on")  # base = tokens removed = the untouched model
 
 
-def build(spec: dict[str, Any] | str, image_size: int | None = None):
-    """A depth adapter around a randomly initialised model built from `spec` (a MODELS key or dict)."""
+def build(spec: dict[str, Any] | str, image_size: int | None = None, device: str | torch.device | None = None):
+    """A depth adapter around a randomly initialised model built from `spec` (a MODELS key or dict).
+
+    `device`: build the model there (weights initialised on it: no CPU copy of a large model).
+    """
+    s = MODELS[spec] if isinstance(spec, str) else spec
+    torch.manual_seed(0)
+    with torch.device(device) if device is not None else contextlib.nullcontext():
+        model = _model(s, image_size)
+    return adapter_for(model.eval())
+
+
+def _model(s: dict[str, Any], image_size: int | None):
     from transformers import (DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTConfig,
                               DPTForDepthEstimation)
 
-    s = MODELS[spec] if isinstance(spec, str) else spec
-    torch.manual_seed(0)
     if s["family"] == "da":
         backbone = Dinov2Config(hidden_size=s["hidden"], num_hidden_layers=s["depth"], num_attention_heads=s["heads"],
                                 intermediate_size=4 * s["hidden"], patch_size=14, image_size=image_size or 518,
@@ -67,14 +88,12 @@ def build(spec: dict[str, Any] | str, image_size: int | None = None):
                                 layerscale_value=1.0, attn_implementation="sdpa")
         config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=s["hidden"],
                                      neck_hidden_sizes=s["neck"], fusion_hidden_size=s["fusion"], patch_size=14)
-        model = DepthAnythingForDepthEstimation(config)
-    else:
-        config = DPTConfig(hidden_size=s["hidden"], num_hidden_layers=s["depth"], num_attention_heads=s["heads"],
-                           intermediate_size=4 * s["hidden"], image_size=image_size or 384, patch_size=16,
-                           backbone_out_indices=s["out"], neck_hidden_sizes=s["neck"], fusion_hidden_size=s["fusion"],
-                           use_auxiliary_head=False, attn_implementation="sdpa")
-        model = DPTForDepthEstimation(config)
-    return adapter_for(model.eval())
+        return DepthAnythingForDepthEstimation(config)
+    config = DPTConfig(hidden_size=s["hidden"], num_hidden_layers=s["depth"], num_attention_heads=s["heads"],
+                       intermediate_size=4 * s["hidden"], image_size=image_size or 384, patch_size=16,
+                       backbone_out_indices=s["out"], neck_hidden_sizes=s["neck"], fusion_hidden_size=s["fusion"],
+                       use_auxiliary_head=False, attn_implementation="sdpa")
+    return DPTForDepthEstimation(config)
 
 
 def profile_forward(fn) -> tuple[int, list[str]]:
@@ -159,13 +178,20 @@ def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: 
     out["softmax_calls"] = {k: sum(op in ("aten::_softmax", "aten::softmax") for op in ops[k]) for k in VARIANTS}
     out["off_same_ops_as_base"] = ops["off"] == ops["base"]
     for clock, series in (("", times), ("cpu_", cpu)):
-        for k in ("on", "off"):
-            ratios = [a / b for a, b in zip(series[k], series["base"])]
-            q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
-            out[f"{clock}{k}_ratio"] = (statistics.median(ratios), q[0], q[2])
-            out[f"{clock}{k}_ci"] = median_ci(ratios)
-            # Noise only ever adds time, so the fastest of many runs is a steadier estimate than the median.
-            out[f"{clock}{k}_min_ratio"] = min(series[k]) / min(series["base"])
+        out.update(ratio_stats(series, clock))
+    return out
+
+
+def ratio_stats(series: dict[str, list[float]], prefix: str = "") -> dict[str, tuple[float, ...] | float]:
+    """Paired per-round ratios of on and off to base: median with IQR, 95% CI of the median, fastest/fastest."""
+    out: dict[str, Any] = {}
+    for k in ("on", "off"):
+        ratios = [a / b for a, b in zip(series[k], series["base"])]
+        q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
+        out[f"{prefix}{k}_ratio"] = (statistics.median(ratios), q[0], q[2])
+        out[f"{prefix}{k}_ci"] = median_ci(ratios)
+        # Noise only ever adds time, so the fastest of many runs is a steadier estimate than the median.
+        out[f"{prefix}{k}_min_ratio"] = min(series[k]) / min(series["base"])
     return out
 
 
@@ -178,6 +204,84 @@ def median_ci(xs: list[float]) -> tuple[float, float]:
     half = 0.98 * n ** 0.5
     lo, hi = max(0, int(n / 2 - half)), min(n - 1, int(-(-(n / 2 + half) // 1)))
     return xs[lo], xs[hi]
+
+
+def device_pair(spec: dict[str, Any] | str, device: str | torch.device, m: int = 8):
+    """Two copies of the model on `device`: (untouched adapter, adapter with m tokens per block, its tokens).
+
+    Two copies, not one switched by `tokens.remove()`: a compiled model would recompile on every switch.
+    """
+    base, tok = build(spec, device=device), build(spec, device=device)
+    tokens = ta.add_calibration_tokens(tok.model, m=m, blocks=tok.blocks, generator=torch.Generator().manual_seed(0))
+    return base, tok, tokens
+
+
+def measure_device(base, tok, tokens, size: tuple[int, int], rounds: int = 30, batch: int = 1,
+                   compile_backend: str | None = None, warmup: int = 3) -> dict[str, Any]:
+    """Interleaved GPU timings, forward peak memory and (compiled) graph breaks of base / off / on.
+
+    `base`, `tok`, `tokens` as `device_pair` returns them, already in the dtype to measure.
+    `compile_backend`: None for eager, else a `torch.compile` backend ("inductor").
+    Times are milliseconds (CUDA events); peaks are bytes above what was allocated before the forward;
+    compiled runs add `graph_breaks` per variant and count graphs compiled while timed (recompiles).
+    """
+    x = torch.rand(batch, 3, *size, device=base.device)  # (B, 3, H, W); the adapter casts to its dtype
+    f_base, f_tok = base.__call__, tok.__call__
+    breaks = None
+    if compile_backend is not None:
+        breaks = graph_breaks(base, tok, tokens, x)  # before compiling: explain resets Dynamo's cache
+        f_base = torch.compile(f_base, backend=compile_backend, dynamic=False)
+        f_tok = torch.compile(f_tok, backend=compile_backend, dynamic=False)
+
+    def forward(variant: str) -> torch.Tensor:
+        if variant == "base":
+            return f_base(x)
+        with tokens.disabled() if variant == "off" else contextlib.nullcontext():
+            return f_tok(x)
+
+    mode = "eager" if compile_backend is None else "compile" if compile_backend == "inductor" else f"compile:{compile_backend}"
+    out: dict[str, Any] = {"mode": mode, "dtype": str(base.dtype).removeprefix("torch."),
+                           "batch": batch, "blocks": len(tok.blocks), "warmup_s": {}, "peak": {}}
+    out["params"] = {"base": _param_bytes(base.model), "on": _param_bytes(tok.model)}
+    with torch.inference_mode():
+        for v in VARIANTS:  # the first call compiles
+            t = time.perf_counter()
+            for _ in range(warmup):
+                devices.cuda_time_ms(lambda: forward(v))
+            out["warmup_s"][v] = time.perf_counter() - t
+        for v in VARIANTS:
+            before, peak = devices.cuda_peak_bytes(lambda: forward(v))
+            out["peak"][v] = peak - before
+        times: dict[str, list[float]] = {k: [] for k in VARIANTS}
+        graphs = compiled_graphs()
+        for r in range(rounds):
+            for v in VARIANTS[r % 3:] + VARIANTS[:r % 3]:  # rotate, so no variant always runs first
+                times[v].append(devices.cuda_time_ms(lambda: forward(v)))
+        out["recompiles_while_timed"] = compiled_graphs() - graphs  # > 0: the timings mix compiled and new code
+    out["times_ms"] = times
+    out["median_ms"] = {k: statistics.median(t) for k, t in times.items()}
+    out["on_minus_base_ms"] = statistics.median(a - b for a, b in zip(times["on"], times["base"]))
+    if breaks is not None:
+        out["graph_breaks"], out["extra_graph_breaks"] = breaks, max(breaks["on"], breaks["off"]) - breaks["base"]
+    return {**out, **ratio_stats(times)}
+
+
+def graph_breaks(base, tok, tokens, x: torch.Tensor) -> dict[str, int]:
+    """Graph breaks of each variant's forward on `x`, as `torch._dynamo.explain` counts them (graphs - 1).
+
+    Counted per variant in a fresh Dynamo state (explain resets it), so frames the variants share
+    count for each of them.
+    """
+    out = {}
+    with torch.inference_mode():
+        for v in VARIANTS:
+            with tokens.disabled() if v == "off" else contextlib.nullcontext():
+                out[v] = torch._dynamo.explain(base.__call__ if v == "base" else tok.__call__)(x).graph_break_count
+    return out
+
+
+def _param_bytes(model: torch.nn.Module) -> int:
+    return sum(p.numel() * p.element_size() for p in model.parameters())
 
 
 def machine() -> str:
@@ -194,22 +298,49 @@ def pct(x: float) -> str:
     return f"{100 * (x - 1):+.2f}%"
 
 
-def main() -> None:
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--device", choices=["cpu", "cuda"], default=default_device(), help="default: cuda when available")
     p.add_argument("--models", nargs="+", default=["da2-s", "da2-b"], choices=list(MODELS))
-    p.add_argument("--sizes", nargs="+", default=["518x518"], help="HxW; DPT rounds to multiples of 16")
+    p.add_argument("--sizes", nargs="+", type=size_arg, default=[(518, 518)], help="HxW; DPT rounds to multiples of 16")
     p.add_argument("--all", action="store_true", help="every model at 518x518, 462x616 and 700x700")
     p.add_argument("--m", type=int, default=8)
-    p.add_argument("--rounds", type=int, default=8, help="interleaved rounds (one forward per variant each)")
-    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--rounds", type=int, default=None,
+                   help="interleaved rounds (one forward per variant each); default 8 on cpu, 30 on cuda")
+    p.add_argument("--batch", type=int, nargs="+", default=None, help="default: 1 on cpu, 1 and 8 on cuda")
+    p.add_argument("--dtypes", nargs="+", choices=list(DTYPES), default=None, help="cuda only (default: both)")
+    p.add_argument("--modes", nargs="+", choices=["eager", "compile"], default=None,
+                   help="cuda only (default: both); compile = torch.compile with inductor")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--release-memory", action="store_true", help="glibc's default malloc (no keep_freed_memory)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    check_device(p, args)
+    cuda = args.device == "cuda"
+    if not cuda and (args.dtypes or args.modes):
+        p.error("--dtypes and --modes apply to --device cuda; the CPU measurement is fp32, eager")
+    args.rounds = (30 if cuda else 8) if args.rounds is None else args.rounds
+    args.batch = ([1, 8] if cuda else [1]) if args.batch is None else args.batch
+    args.dtypes, args.modes = args.dtypes or list(DTYPES), args.modes or ["eager", "compile"]
+    if not cuda and len(args.batch) > 1:
+        p.error(f"--batch {args.batch}: one batch size per CPU run")
+    if min(args.batch) < 1 or args.rounds < 1 or args.m < 1:
+        p.error(f"--batch {args.batch}, --rounds {args.rounds}, --m {args.m}: each must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.device == "cuda":
+        main_cuda(args)
+        return
     kept = False if args.release_memory else ta.keep_freed_memory()  # as the CLI: fewer page faults, less noise
     if args.threads:
         torch.set_num_threads(args.threads)
     models = list(MODELS) if args.all else args.models
-    sizes = PAPER_SIZES if args.all else [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    sizes = PAPER_SIZES if args.all else args.sizes
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print("| model | size (tokens N) | FLOP ratio on/base | wall on/base (IQR) | wall off/base (IQR) | "
           "CPU-time on/base (IQR) | CPU-time off/base (IQR) | 95% CI of the median, wall on/base; off/base | "
@@ -221,7 +352,7 @@ def main() -> None:
         for size in sizes:
             adapter = build(name)
             size = adapter.valid_size(*size)
-            r = measure(adapter, size, args.m, args.rounds, args.batch)
+            r = measure(adapter, size, args.m, args.rounds, args.batch[0])
             p_ = adapter.patch_size
             n = (size[0] // p_) * (size[1] // p_) + 1
             dim = MODELS[name]["hidden"]
@@ -242,6 +373,47 @@ def main() -> None:
                   f"| {r['off_same_ops_as_base']} |", flush=True)
             del adapter
     print(f"# load average at end {os.getloadavg()}")
+
+
+
+def device_summary(name: str, size: tuple[int, int], r: dict[str, Any]) -> dict[str, Any]:
+    """One flat row of a `measure_device` result, as the table and the JSON report show it."""
+    tok = r["params"]["on"] - r["params"]["base"]
+    extra = r["peak"]["on"] - r["peak"]["base"] + tok
+    iqr = {k: f"{100 * (r[f'{k}_ratio'][1] - 1):+.2f}..{100 * (r[f'{k}_ratio'][2] - 1):+.2f}" for k in ("on", "off")}
+    row = {"model": name, "size": f"{size[0]}x{size[1]}", "dtype": r["dtype"], "mode": r["mode"], "batch": r["batch"],
+           "base ms": r["median_ms"]["base"], "off ms": r["median_ms"]["off"], "on ms": r["median_ms"]["on"],
+           "on-base ms": r["on_minus_base_ms"],
+           "on/base %": 100 * (r["on_ratio"][0] - 1), "on/base IQR %": iqr["on"],
+           "off/base %": 100 * (r["off_ratio"][0] - 1), "off/base IQR %": iqr["off"],
+           "fastest on/base %": 100 * (r["on_min_ratio"] - 1),
+           "token bytes": tok, "peak +bytes": extra,
+           "peak +%": 100 * extra / (r["peak"]["base"] + r["params"]["base"])}
+    compiled = "graph_breaks" in r  # eager rows leave these cells empty
+    row["graph breaks base/off/on"] = "/".join(str(r["graph_breaks"][k]) for k in VARIANTS) if compiled else None
+    row["recompiles while timed"] = r["recompiles_while_timed"] if compiled else None
+    return row
+
+
+def main_cuda(args: argparse.Namespace) -> None:
+    print(f"# device: {gpu_name()}; m={args.m}, {args.rounds} interleaved rounds, CUDA-event times")
+    rows = []
+    for name in list(MODELS) if args.all else args.models:
+        base, tok, tokens = device_pair(name, "cuda", args.m)
+        for dtype in args.dtypes:  # fp32 first: the cast to bf16 is one-way
+            base.model.to(DTYPES[dtype])
+            tok.model.to(DTYPES[dtype])
+            for size in PAPER_SIZES if args.all else args.sizes:
+                size = base.valid_size(*size)
+                for mode in args.modes:
+                    for batch in args.batch:
+                        r = measure_device(base, tok, tokens, size, args.rounds, batch,
+                                           "inductor" if mode == "compile" else None)
+                        rows.append(device_summary(name, size, r))
+                        table = markdown_table(rows).splitlines()
+                        print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
+        del base, tok, tokens
+        torch.cuda.empty_cache()
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """One training step of the token recipe against one step of full fine-tuning (same loss), random weights.
 
-Both steps are `tokenadapt.recipe.train._Run.train_step` on the Depth Anything V2 Small architecture:
+Both steps are `TrainingRun.train_step` (tokenadapt's trainer) on the Depth Anything V2 Small architecture:
 tokens = teacher forward with tokens off (no_grad) + student forward/backward with tokens on, Adam
 on the tokens; finetune = forward of a frozen deepcopy teacher + student forward/backward of all
 weights, Adam on all weights. Gradients are released (`zero_grad(set_to_none=True)`) before each
@@ -19,9 +19,15 @@ trainer as written does hold them; `finetune-as-is` measures that).
   tokenadapt/recipe/_lean.py);
 - ddp: images/s of the token trainer in 2 gloo processes against 1 process, same per-process batch.
 
+On a GPU (`--device cuda`, the default when one is visible) steps are timed with CUDA events, the
+phases synchronize at each mark, the memory children read `torch.cuda.max_memory_allocated` (after
+`reset_peak_memory_stats`: everything alive, weights to activations), `--amp bf16|fp16` runs the
+trainer's autocast, and ddp uses NCCL, one process per GPU (2 processes only with 2 GPUs).
+
     python benchmarks/train_cost.py                       # everything, ~10 min on 2 idle CPU cores
     python benchmarks/train_cost.py --parts time memory   # a subset
     python benchmarks/train_cost.py --release-memory      # glibc's default malloc (see tokenadapt.runtime)
+    python benchmarks/train_cost.py --device cuda --model da2-l --batch 4 --rounds 10 --parts time memory
 
 Like the `tokenadapt` CLI, every process here first calls `tokenadapt.keep_freed_memory()` unless
 `--release-memory` is given.
@@ -47,9 +53,12 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import devices  # noqa: E402  (devices.cuda_*: the GPU calls, one place to replace in tests)
+from devices import check_device, default_device, gpu_name, size_arg  # noqa: E402
 from overhead import FLOP_MAPPING, build, machine, profile_forward  # noqa: E402
 
-from tokenadapt.recipe.train import TrainConfig, _Run  # noqa: E402
+from tokenadapt.recipe.train import TrainConfig  # noqa: E402
+from tokenadapt.recipe.train import _Run as TrainingRun  # noqa: E402
 from tokenadapt.runtime import keep_freed_memory  # noqa: E402
 
 
@@ -59,27 +68,31 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
 
 
 SPEC: Any = "da2-s"  # the model every part builds (--model); DDP always uses da2-s
+VARIANTS = ["tokens", "tokens-full-save", "finetune", "finetune-as-is", "tokens-cached", "finetune-cached"]
 
 
-def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None) -> _Run:
-    """A `_Run` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
-    finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up)."""
-    adapter = build(spec or SPEC, image_size=size[0])
+def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None,
+             device: str | None = None, amp: str = "none") -> TrainingRun:
+    """A `TrainingRun` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
+    finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up).
+
+    `device`: where the model is built (None: the CPU); `amp`: the trainer's autocast (none, bf16, fp16)."""
+    adapter = build(spec or SPEC, image_size=size[0], device=device)
     method = "finetune" if variant.startswith("finetune") else "tokens"
     cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save",
-                      teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0)
-    run = _Run(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
+                      teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0, amp=amp)
+    run = TrainingRun(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
     run.variant = variant
     return run
 
 
-def step(run: _Run, x: torch.Tensor) -> float:
+def step(run: TrainingRun, x: torch.Tensor) -> float:
     if run.variant != "finetune-as-is":
         run.optimizer.zero_grad(set_to_none=True)  # fair: no gradients held through the forward
     return run.train_step(x)
 
 
-def persistent_bytes(run: _Run) -> int:
+def persistent_bytes(run: TrainingRun) -> int:
     """Bytes of the distinct tensors alive between steps: weights, buffers, teacher, optimizer state, grads."""
     seen: dict[int, int] = {}
     modules = [run.model] + ([run.teacher.model] if run.teacher is not None else [])
@@ -92,7 +105,7 @@ def persistent_bytes(run: _Run) -> int:
     return sum(seen.values())
 
 
-def saved_bytes(run: _Run, x: torch.Tensor) -> dict[str, int]:
+def saved_bytes(run: TrainingRun, x: torch.Tensor) -> dict[str, int]:
     """Bytes autograd saved for backward in one loss forward, by node type (parameters excluded)."""
     params = {p.untyped_storage().data_ptr() for p in run.model.parameters()}
     loss = run.loss(x)
@@ -120,7 +133,7 @@ def saved_bytes(run: _Run, x: torch.Tensor) -> dict[str, int]:
     return dict(by_op)
 
 
-def step_flops(run: _Run, x: torch.Tensor) -> tuple[int, int]:
+def step_flops(run: TrainingRun, x: torch.Tensor) -> tuple[int, int]:
     """(forward FLOPs of the step: teacher + student + warps, backward FLOPs)."""
     run.optimizer.zero_grad(set_to_none=True)
     with FlopCounterMode(display=False, custom_mapping=FLOP_MAPPING) as fwd:
@@ -130,73 +143,107 @@ def step_flops(run: _Run, x: torch.Tensor) -> tuple[int, int]:
     return fwd.get_total_flops(), bwd.get_total_flops()
 
 
-def memory_child(variant: str, size: tuple[int, int], batch: int) -> dict[str, Any]:
-    """In this (fresh) process: one warm-up step, then peak tensor memory of one profiled step."""
-    run = make_run(variant, size, batch)
-    x = images(batch, size)
+def memory_child(variant: str, size: tuple[int, int], batch: int, device: str = "cpu",
+                 amp: str = "none") -> dict[str, Any]:
+    """In this (fresh) process: one warm-up step, then peak tensor memory of one steady-state step."""
+    run = make_run(variant, size, batch, device=None if device == "cpu" else device, amp=amp)
+    x = images(batch, size).to(device)
     step(run, x)
-    if run.variant == "finetune-as-is":
-        held = persistent_bytes(run)  # gradients of the last step stay alive into the next forward
-    else:
-        run.optimizer.zero_grad(set_to_none=True)
+    if run.variant != "finetune-as-is":
+        run.optimizer.zero_grad(set_to_none=True)  # gradients of the last step would stay into the next forward
+    if device == "cpu":
         held = persistent_bytes(run)
-    window, _ = profile_forward(lambda: step(run, x))
+        window, _ = profile_forward(lambda: step(run, x))
+    else:
+        held, peak = devices.cuda_peak_bytes(lambda: step(run, x))  # held: everything alive at the step's start
+        window = peak - held
     return {"variant": variant, "held": held, "window_peak": window, "peak": held + window,
             "maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
             "optimizer_state": sum(v.numel() * v.element_size() for s in run.optimizer.state.values()
                                    for v in s.values() if torch.is_tensor(v) and v.dim() > 0)}
 
 
-def memory(variants: list[str], size: tuple[int, int], batch: int, release: bool) -> list[dict[str, Any]]:
+def memory(variants: list[str], size: tuple[int, int], batch: int, release: bool, device: str = "cpu",
+           amp: str = "none") -> list[dict[str, Any]]:
     results = []
     for v in variants:
         cmd = [sys.executable, __file__, "--child", v, "--size", f"{size[0]}x{size[1]}", "--batch", str(batch)]
         cmd += ["--release-memory"] if release else []
-        cmd += ["--model", SPEC]
+        cmd += ["--model", SPEC, "--device", device, "--amp", amp]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         results.append(json.loads(out.strip().splitlines()[-1]))
     return results
 
 
-def timing(variants: list[str], size: tuple[int, int], batch: int, rounds: int) -> dict[str, list[float]]:
-    runs = {v: make_run(v, size, batch) for v in variants}
-    x = images(batch, size)
-    for run in runs.values():
-        step(run, x)  # warm-up, and Adam's state exists from here on
+def wall_s(fn) -> float:
+    """Seconds of `fn()` on the host clock (CPU work is done when it returns)."""
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def gpu_s(fn) -> float:
+    """Seconds of `fn()` on the GPU, from CUDA events around it."""
+    return devices.cuda_time_ms(fn) / 1e3
+
+
+def time_steps(runs: dict[str, TrainingRun], x: torch.Tensor, rounds: int, timer=wall_s) -> dict[str, list[float]]:
+    """Steps of the warmed-up `runs`, interleaved in a rotating order: seconds per step, by variant."""
+    variants = list(runs)
     times: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(rounds):
-        order = variants[r % len(variants):] + variants[:r % len(variants)]
-        for v in order:
-            t = time.perf_counter()
-            step(runs[v], x)
-            times[v].append(time.perf_counter() - t)
+        for v in variants[r % len(variants):] + variants[:r % len(variants)]:
+            times[v].append(timer(lambda: step(runs[v], x)))
     return times
 
 
-def phases(variants: list[str], size: tuple[int, int], batch: int, rounds: int) -> dict[str, dict[str, float]]:
+def timing(variants: list[str], size: tuple[int, int], batch: int, rounds: int, device: str = "cpu",
+           amp: str = "none") -> dict[str, list[float]]:
+    runs = {v: make_run(v, size, batch, device=None if device == "cpu" else device, amp=amp) for v in variants}
+    x = images(batch, size).to(device)
+    for run in runs.values():
+        step(run, x)  # warm-up, and Adam's state exists from here on
+    return time_steps(runs, x, rounds, wall_s if device == "cpu" else gpu_s)
+
+
+def clock_for(device: str):
+    """`time.perf_counter`; on a GPU, taken after the GPU has caught up, so a mark closes the work queued before it."""
+    if device == "cpu":
+        return time.perf_counter
+
+    def now() -> float:
+        torch.cuda.synchronize()
+        return time.perf_counter()
+
+    return now
+
+
+def phases(variants: list[str], size: tuple[int, int], batch: int, rounds: int, device: str = "cpu",
+           amp: str = "none") -> dict[str, dict[str, float]]:
     """Median seconds of each phase of a step: teacher forward, student forward, the rest of the loss
     (camera draw, warps, loss), backward, optimizer step. Forward hooks on the models time the two
     forwards; steps interleaved as in `timing`."""
-    runs = {v: make_run(v, size, batch) for v in variants}
-    x = images(batch, size)
+    runs = {v: make_run(v, size, batch, device=None if device == "cpu" else device, amp=amp) for v in variants}
+    x = images(batch, size).to(device)
+    now = clock_for(device)
     marks: list[float] = []
     for run in runs.values():
         for m in [run.model] + ([run.teacher.model] if run.teacher is not None else []):
-            m.register_forward_pre_hook(lambda *_: marks.append(time.perf_counter()))
-            m.register_forward_hook(lambda *_: marks.append(time.perf_counter()))
+            m.register_forward_pre_hook(lambda *_: marks.append(now()))
+            m.register_forward_hook(lambda *_: marks.append(now()))
         step(run, x)  # warm-up
     out: dict[str, dict[str, list[float]]] = {v: defaultdict(list) for v in variants}
     for r in range(rounds):
         for v in variants[r % len(variants):] + variants[:r % len(variants)]:
             run, marks[:] = runs[v], []
             run.optimizer.zero_grad(set_to_none=True)
-            t0 = time.perf_counter()
+            t0 = now()
             loss = run.loss(x)
-            t1 = time.perf_counter()
+            t1 = now()
             loss.backward()
-            t2 = time.perf_counter()
+            t2 = now()
             run.optimizer.step()
-            t3 = time.perf_counter()
+            t3 = now()
             # The teacher runs first in `loss`; with a warm cache it does not run at all.
             if len(marks) == 4:
                 teacher, student = marks[1] - marks[0], marks[3] - marks[2]
@@ -211,41 +258,44 @@ def phases(variants: list[str], size: tuple[int, int], batch: int, rounds: int) 
 
 # ---------------------------------------------------------------- DDP
 def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: int, init: str, queue,
-                release: bool) -> None:
+                release: bool, device: str = "cpu") -> None:
     import torch.distributed as dist
 
     if not release:
         keep_freed_memory()  # a spawned process starts with glibc's defaults
     torch.set_num_threads(threads)
+    where = None if device == "cpu" else f"cuda:{rank}"  # one GPU per process
     if world > 1:
-        dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
-    adapter = build("da2-s", image_size=size[0])
+        dist.init_process_group("gloo" if device == "cpu" else "nccl", init_method=init, rank=rank, world_size=world)
+    adapter = build("da2-s", image_size=size[0], device=where)
     cfg = TrainConfig(batch_size=batch, size=size, m=8)
-    run = _Run(adapter, [None] * (batch * world), cfg, Path(tempfile.mkdtemp()))
-    x = images(batch, size, seed=rank)
+    run = TrainingRun(adapter, [None] * (batch * world), cfg, Path(tempfile.mkdtemp()))
+    x = images(batch, size, seed=rank).to(where or "cpu")
+    now = clock_for(device)
     run.train_step(x)  # warm-up
     if world > 1:
         dist.barrier()
-    t = time.perf_counter()
+    t = now()
     for _ in range(steps):
         run.optimizer.zero_grad(set_to_none=True)
         run.train_step(x)
     if world > 1:
         dist.barrier()
-    elapsed = time.perf_counter() - t
+    elapsed = now() - t
     if rank == 0:
         queue.put(world * batch * steps / elapsed)
     if world > 1:
         dist.destroy_process_group()
 
 
-def ddp_throughput(world: int, threads: int, size, batch: int, steps: int, release: bool) -> float:
+def ddp_throughput(world: int, threads: int, size, batch: int, steps: int, release: bool, device: str = "cpu") -> float:
     import torch.multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     init = f"file://{tempfile.mktemp(prefix='ta_ddp_')}"
-    procs = [ctx.Process(target=_ddp_worker, args=(r, world, threads, size, batch, steps, init, queue, release))
+    procs = [ctx.Process(target=_ddp_worker,
+                         args=(r, world, threads, size, batch, steps, init, queue, release, device))
              for r in range(world)]
     for p in procs:
         p.start()
@@ -260,37 +310,51 @@ def mib(b: float) -> str:
     return f"{b / 2**20:.0f} MiB"
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--size", default="518x518")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=default_device(), help="default: cuda when available")
+    p.add_argument("--amp", choices=["none", "bf16", "fp16"], default="none", help="the trainer's autocast (fp16: cuda)")
+    p.add_argument("--size", type=size_arg, default=(518, 518))
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--rounds", type=int, default=3, help="interleaved timed steps per variant")
     p.add_argument("--parts", nargs="+", default=["time", "phases", "flops", "memory", "ddp"],
                    choices=["time", "phases", "flops", "memory", "ddp"])
-    p.add_argument("--variants", nargs="+", default=None,
+    p.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
                    help="time/phases only these (default: tokens tokens-full-save finetune tokens-cached "
                         "finetune-cached)")
-    p.add_argument("--model", default="da2-s", help="an overhead.MODELS name (da2-s, da2-b, da2-l, dpt-l)")
-    p.add_argument("--ddp-size", default="266x266", help="smaller than --size so the DDP part stays short")
+    p.add_argument("--model", default="da2-s", choices=["da2-s", "da2-b", "da2-l", "dpt-l"])
+    p.add_argument("--ddp-size", type=size_arg, default=(266, 266), help="smaller than --size so the DDP part stays short")
     p.add_argument("--ddp-steps", type=int, default=2)
     p.add_argument("--release-memory", action="store_true", help="glibc's default malloc (no keep_freed_memory)")
     p.add_argument("--child", help=argparse.SUPPRESS)
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    check_device(p, args)
+    if args.amp == "fp16" and args.device == "cpu":
+        p.error("--amp fp16 needs --device cuda; use --amp bf16 on the CPU")
+    if min(args.batch, args.rounds, args.ddp_steps) < 1:
+        p.error(f"--batch {args.batch}, --rounds {args.rounds}, --ddp-steps {args.ddp_steps}: each must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     kept = False if args.release_memory else keep_freed_memory()
     global SPEC
     SPEC = args.model
-    size = tuple(int(v) for v in args.size.split("x"))
+    size, dev, amp = args.size, args.device, args.amp
     if args.child:
-        print(json.dumps(memory_child(args.child, size, args.batch)))
+        print(json.dumps(memory_child(args.child, size, args.batch, dev, amp)))
         return
-    print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
-    print(f"# {SPEC}, {size[0]}x{size[1]}, batch {args.batch}, m=8 on every block, fp32")
+    where = gpu_name() if dev == "cuda" else machine()
+    print(f"# machine: {where}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
+    print(f"# {SPEC}, {size[0]}x{size[1]}, batch {args.batch}, m=8 on every block, fp32 weights, amp {amp}"
+          + (", CUDA-event times" if dev == "cuda" else ""))
     variants = ["tokens", "tokens-full-save", "finetune"]
     timed = args.variants or variants + ["tokens-cached", "finetune-cached"]
     if "finetune" not in timed:
         timed = timed + ["finetune"]  # the reference of every ratio
     if "time" in args.parts:
-        t = timing(timed, size, args.batch, args.rounds)
+        t = timing(timed, size, args.batch, args.rounds, dev, amp)
         base = t["finetune"]
         print("\n| step | median s | ratio to finetune (paired median) | all s |\n|---|---|---|---|")
         for v in timed:
@@ -298,7 +362,7 @@ def main() -> None:
             print(f"| {v} | {statistics.median(t[v]):.2f} | {ratio:.3f} | {', '.join(f'{s:.2f}' for s in t[v])} |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "phases" in args.parts:
-        ph = phases(timed, size, args.batch, args.rounds)
+        ph = phases(timed, size, args.batch, args.rounds, dev, amp)
         names = list(next(iter(ph.values())))
         print("\n| phase (median s) | " + " | ".join(timed) + " |\n|---|" + "---|" * len(timed))
         for k in names:
@@ -309,8 +373,8 @@ def main() -> None:
               " of which conv inputs |\n|---|---|---|---|---|---|---|")
         rows = {}
         for v in variants:
-            run = make_run(v, size, args.batch)
-            x = images(args.batch, size)
+            run = make_run(v, size, args.batch, device=None if dev == "cpu" else dev, amp=amp)
+            x = images(args.batch, size).to(dev)
             rows[v] = step_flops(run, x), saved_bytes(run, x)
             del run
         total_ft = sum(rows["finetune"][0])
@@ -320,7 +384,7 @@ def main() -> None:
                   f"| {mib(s['total'])} | {mib(conv)} |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "memory" in args.parts:
-        res = memory(variants + ["finetune-as-is"], size, args.batch, args.release_memory)
+        res = memory(variants + ["finetune-as-is"], size, args.batch, args.release_memory, dev, amp)
         ft = next(r for r in res if r["variant"] == "finetune")["peak"]
         print("\n| step | held between steps | peak during step | peak total | ratio to finetune | optimizer state "
               "| ru_maxrss |\n|---|---|---|---|---|---|---|")
@@ -329,16 +393,19 @@ def main() -> None:
                   f"| {r['peak'] / ft:.3f} | {r['optimizer_state']} B | {mib(r['maxrss'])} |")
         print(f"# load average {os.getloadavg()}", flush=True)
     if "ddp" in args.parts:
-        dsize = tuple(int(v) for v in args.ddp_size.split("x"))
+        dsize = args.ddp_size
         print(f"\n# token trainer, DA-V2-S {dsize[0]}x{dsize[1]}, batch {args.batch} per process, "
               f"{args.ddp_steps} timed steps after 1 warm-up")
-        print("| processes x threads | images/s | ratio to 1 x 2 |\n|---|---|---|")
+        # CPU: processes x threads on the cores; GPU: one process per GPU (NCCL), threads do not matter.
+        grid = [(1, 2), (2, 1), (1, 1), (2, 2)] if dev == "cpu" else [(w, 1) for w in (1, 2)[:torch.cuda.device_count()]]
+        ref = grid[0]
+        print(f"| processes x threads | images/s | ratio to {ref[0]} x {ref[1]} |\n|---|---|---|")
         rates = {}
-        for world, threads in [(1, 2), (2, 1), (1, 1), (2, 2)]:
+        for world, threads in grid:
             rates[(world, threads)] = ddp_throughput(world, threads, dsize, args.batch, args.ddp_steps,
-                                                     args.release_memory)
+                                                     args.release_memory, dev)
             print(f"| {world} x {threads} | {rates[(world, threads)]:.3f} "
-                  f"| {rates[(world, threads)] / rates[(1, 2)]:.3f} |", flush=True)
+                  f"| {rates[(world, threads)] / rates[ref]:.3f} |", flush=True)
         print(f"# load average {os.getloadavg()}")
 
 
