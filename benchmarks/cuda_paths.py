@@ -26,6 +26,23 @@ TINY_SIZE = (28, 28)
 Row = dict[str, Any]
 
 
+def tiny_adapter(device: str = "cpu"):
+    """The tiny random Depth Anything, its last convolution scaled so the depth is O(1).
+
+    HF's 0.02-normal init leaves a tiny random model's depth at ~1e-7, which fp16 flushes to zero,
+    and its gradients with it; the head ends in ReLU(conv), so scaling that conv scales the output.
+    """
+    adapter = overhead.build(TINY, image_size=TINY_SIZE[0])
+    last = [m for m in adapter.model.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    with torch.no_grad():
+        scale = 1.0 / adapter(images(2, TINY_SIZE)).abs().mean().clamp_min(1e-30)
+        last.weight.mul_(scale)
+        if last.bias is not None:
+            last.bias.mul_(scale)
+    adapter.model.to(device)
+    return adapter
+
+
 @contextlib.contextmanager
 def no_tf32() -> Iterator[None]:
     """fp32 comparisons in full fp32: TF32 convolutions would differ by ~1e-3 between two algorithms."""
@@ -43,7 +60,7 @@ def check_autocast(device: str, amp: str) -> Row:
     x = images(2, TINY_SIZE).to(device)
     losses, dtypes = {}, set()
     for mode in ("none", amp):
-        run = make_run("tokens", TINY_SIZE, 2, spec=TINY, device=device, amp=mode)
+        run = make_run("tokens", TINY_SIZE, 2, amp=mode, adapter=tiny_adapter(device))
         linear = next(m for m in run.model.modules() if isinstance(m, torch.nn.Linear))
         hook = linear.register_forward_hook(lambda m, i, o: dtypes.add(o.dtype) if mode == amp else None)
         before = run.params[0].detach().clone()
@@ -63,7 +80,7 @@ def check_lean_convs(device: str, amp: str = "none") -> Row:
     grads, saved, patched = {}, {}, 0
     with no_tf32():
         for variant in ("tokens-full-save", "tokens"):
-            run = make_run(variant, TINY_SIZE, 2, spec=TINY, device=device, amp=amp)
+            run = make_run(variant, TINY_SIZE, 2, amp=amp, adapter=tiny_adapter(device))
             saved[variant] = train_cost.saved_bytes(run, x)["total"]
             run.optimizer.zero_grad(set_to_none=True)
             run.loss(x).backward()
@@ -81,7 +98,7 @@ def check_lean_convs(device: str, amp: str = "none") -> Row:
 
 def check_teacher_cache(device: str) -> Row:
     """The trainer's teacher cache on device tensors: misses then hits, predictions back on the device."""
-    run = make_run("tokens-cached", TINY_SIZE, 2, spec=TINY, device=device)
+    run = make_run("tokens-cached", TINY_SIZE, 2, adapter=tiny_adapter(device))
     x = images(2, TINY_SIZE).to(device)
     step(run, x)
     step(run, x)
@@ -111,8 +128,7 @@ def check_keep_freed_memory(device: str) -> Row:
 
 def check_token_file(device: str) -> Row:
     """A token file saved from a model on `device` loads into the same model on the CPU: same tokens, same output."""
-    src, dst = overhead.build(TINY, image_size=TINY_SIZE[0]), overhead.build(TINY, image_size=TINY_SIZE[0])
-    src.model.to(device)
+    src, dst = tiny_adapter(device), tiny_adapter("cpu")
     tokens = ta.add_calibration_tokens(src.model, m=4, blocks=src.blocks, generator=torch.Generator().manual_seed(0))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "tokens.safetensors"
@@ -120,9 +136,11 @@ def check_token_file(device: str) -> Row:
         loaded = ta.load_calibration_tokens(dst.model, path, blocks=dst.blocks)
     x = images(1, TINY_SIZE)
     with torch.no_grad(), no_tf32():
-        err = (src(x.to(device)).cpu() - dst(x)).abs().max().item()
+        ref = dst(x)
+        err = ((src(x.to(device)).cpu() - ref).abs().max() / ref.abs().max()).item()
     same = loaded["default"].device.type == "cpu" and torch.equal(loaded["default"].detach(), tokens["default"].detach().cpu())
-    return {"ok": same and err < 1e-4, "tokens equal": same, "max output diff": err}
+    # Two devices' kernels (attention, convolutions) sum in different orders: ~1e-6 apart in fp32.
+    return {"ok": same and err < 1e-4, "tokens equal": same, "max output diff / max output": err}
 
 
 def cuda_path_items(device: str) -> list[tuple[str, Callable[[], Iterable[Row]]]]:

@@ -267,7 +267,8 @@ def ddp_smoke(spec: Any, size: tuple[int, int], batch: int, steps: int = 2, devi
     with socket.socket() as sock:  # a free port, released just before the store binds it
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    extra = {"device_id": torch.device(device)} if device != "cpu" else {}
+    # NCCL binds the group to one device, which needs an index ("cuda" alone is refused).
+    extra = {"device_id": torch.device("cuda", torch.cuda.current_device())} if device != "cpu" else {}
     dist.init_process_group(backend, init_method=f"tcp://127.0.0.1:{port}", rank=0, world_size=1,
                             timeout=datetime.timedelta(seconds=60), **extra)
     try:

@@ -72,12 +72,13 @@ VARIANTS = ["tokens", "tokens-full-save", "finetune", "finetune-as-is", "tokens-
 
 
 def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None,
-             device: str | None = None, amp: str = "none") -> TrainingRun:
+             device: str | None = None, amp: str = "none", adapter: Any = None) -> TrainingRun:
     """A `TrainingRun` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
     finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up).
 
-    `device`: where the model is built (None: the CPU); `amp`: the trainer's autocast (none, bf16, fp16)."""
-    adapter = build(spec or SPEC, image_size=size[0], device=device)
+    `device`: where the model is built (None: the CPU); `amp`: the trainer's autocast (none, bf16, fp16);
+    `adapter`: train this one (on its device) instead of building `spec`."""
+    adapter = adapter or build(spec or SPEC, image_size=size[0], device=device)
     method = "finetune" if variant.startswith("finetune") else "tokens"
     cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save",
                       teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0, amp=amp)
