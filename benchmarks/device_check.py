@@ -3,19 +3,21 @@
     python benchmarks/device_check.py --out device_report/                 # at most 8 minutes
     python benchmarks/device_check.py --out device_report/ --budget-s 300  # a shorter slot
 
-Four stages, in this order; each gets its share of the time left (10 / 45 / 30 / 15 %), and time a
-stage does not use passes to the next:
+Five stages, in this order; each gets its share of the time left (10 / 30 / 25 / 10 / 25 %), and
+time a stage does not use passes on to the next:
 
 1. cuda paths, on a tiny random model: the token trainer under autocast fp16 and bf16, the lean
    frozen convolutions (same token gradients as autograd's, less saved), the teacher cache with
    CUDA tensors, `keep_freed_memory` leaving the CUDA allocator alone, a token file saved from a
    CUDA model loaded into the same model on the CPU;
-2. inference overhead (`overhead.measure_device`): DA-V2-S and DA-V2-L at 518x518, DPT-Large at
-   512x512, random weights from the public configs, m=8, batch 1 and 8, fp32 and bf16, eager; then
-   `torch.compile` (inductor) rows with the graph breaks of base / tokens off / tokens on;
+2. inference overhead (`overhead.measure_device`), eager: DA-V2-S and DA-V2-L at 518x518,
+   DPT-Large at 512x512, random weights from the public configs, m=8, batch 1 and 8, fp32 and bf16;
 3. one training step, tokens against full fine-tuning, DA-V2-S and DA-V2-L at 518x518, batch 4:
    time ratio, peak-memory ratio, images/s (fp32, then autocast bf16);
-4. a one-process NCCL run of the token trainer (world_size 1, TCP rendezvous on localhost).
+4. a one-process NCCL run of the token trainer (world_size 1, TCP rendezvous on localhost);
+5. stage 2 under `torch.compile` (inductor), batch 1, with the graph breaks of base / tokens off /
+   tokens on (`torch._dynamo.explain`); last, because compiling is the slowest and least
+   predictable part, so it gets whatever time is left.
 
 After every row it rewrites `report.md` (the tables) and `report.json` (the same rows, plus GPU
 name, driver, torch and CUDA versions) under --out, so a run that is stopped leaves what it had.
@@ -39,6 +41,9 @@ import signal
 import subprocess
 import sys
 import time
+
+STARTED = time.monotonic()  # the budget counts the imports below (torch, transformers) too
+
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,16 +64,17 @@ Row = dict[str, Any]
 
 
 # ---------------------------------------------------------------- budget
-class BudgetExceeded(Exception):
-    """A stage's time is up (raised by `alarm`, or by the check between rows)."""
+class BudgetExceeded(BaseException):
+    """A stage's time is up (raised by `alarm`, or before an item). A BaseException, like
+    KeyboardInterrupt: library code that catches Exception must not swallow it."""
 
 
 class Budget:
     """A deadline on an injectable clock (the tests pass a fake one)."""
 
-    def __init__(self, seconds: float, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, seconds: float, clock: Callable[[], float] = time.monotonic, start: float | None = None) -> None:
         self.clock = clock
-        self.start = clock()
+        self.start = clock() if start is None else start
         self.deadline = self.start + seconds
 
     def left(self) -> float:
@@ -77,7 +83,7 @@ class Budget:
     def stage_end(self, share: float, shares_left: float) -> float:
         """When a stage ends that gets `share` of the time left, shared with stages of `shares_left` in all."""
         now = self.clock()
-        return now + max(self.deadline - now, 0.0) * share / shares_left
+        return min(now + max(self.deadline - now, 0.0) * share / shares_left, self.deadline)
 
 
 @contextlib.contextmanager
@@ -292,21 +298,23 @@ def ddp_smoke(spec: Any, size: tuple[int, int], batch: int, steps: int = 2, devi
 
 
 def stages(args: argparse.Namespace) -> list[Stage]:
-    def infer(name: str, size: tuple[int, int], dtypes: list[str], backend: str | None = None):
-        return lambda: inference_rows(name, size, args.batches, dtypes, args.rounds, backend)
+    def infer(name: str, size: tuple[int, int], batches: list[int], dtypes: list[str], backend: str | None = None):
+        return lambda: inference_rows(name, size, batches, dtypes, args.rounds, backend)
 
     models = [("da2-s", (518, 518)), ("da2-l", (518, 518)), ("dpt-l", (512, 512))]
-    inference = [(f"{n} {s[0]}x{s[1]} eager", infer(n, s, ["fp32", "bf16"])) for n, s in models]
-    # Compiling costs ~a minute a variant for a large model: the small one first, in both dtypes.
-    inference += [(f"{n} {s[0]}x{s[1]} compile {d}", infer(n, s, [d], "inductor"))
-                  for (n, s), d in [(models[0], "fp32"), (models[0], "bf16"), (models[1], "bf16"), (models[2], "bf16")]]
+    inference = [(f"{n} {s[0]}x{s[1]} eager", infer(n, s, args.batches, ["fp32", "bf16"])) for n, s in models]
     training = [(f"{n} {a}", lambda n=n, a=a: [device_step_cost(n, (518, 518), 4, args.train_rounds, a)])
                 for a in ("none", "bf16") for n in ("da2-s", "da2-l")]
     ddp = [("nccl, world_size 1", lambda: [ddp_smoke("da2-s", (266, 266), 4, 3)])]
+    # Each compiled row traces and compiles three variants (a minute or more for a large model): batch 1
+    # only, the small model first, and last of all, so it gets whatever time the others leave.
+    compiled = [(f"{n} {s[0]}x{s[1]} compile {d}", infer(n, s, [1], [d], "inductor"))
+                for (n, s), d in [(models[0], "bf16"), (models[0], "fp32"), (models[1], "bf16"), (models[2], "bf16")]]
     return [Stage("1. CUDA paths (tiny model)", 0.10, cuda_path_items("cuda")),
-            Stage("2. inference overhead, m=8", 0.45, inference),
-            Stage("3. training step, tokens vs full fine-tuning, batch 4", 0.30, training),
-            Stage("4. DDP smoke run of the token trainer", 0.15, ddp)]
+            Stage("2. inference overhead, m=8, eager", 0.30, inference),
+            Stage("3. training step, tokens vs full fine-tuning, batch 4", 0.25, training),
+            Stage("4. DDP smoke run of the token trainer", 0.10, ddp),
+            Stage("5. inference overhead, m=8, torch.compile (inductor)", 0.25, compiled)]
 
 
 # ---------------------------------------------------------------- main
@@ -329,8 +337,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    budget = Budget(args.budget_s)  # started before CUDA's own start-up, which counts too
-    if not torch.cuda.is_available():
+    budget = Budget(args.budget_s, start=STARTED)
+    if not cuda_available():
         print(f"device_check: no CUDA device (torch {torch.__version__}, built for CUDA {torch.version.cuda}); "
               "run it on a machine with an NVIDIA GPU", file=sys.stderr)
         return NO_CUDA
@@ -340,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     run_stages(stages(args), budget, report, args.out, cleanup=free_gpu)
     print(markdown(report))
     return exit_code(report)
+
+
+def cuda_available() -> bool:
+    return torch.cuda.is_available()
 
 
 def free_gpu() -> None:

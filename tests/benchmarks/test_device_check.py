@@ -43,7 +43,7 @@ def test_each_stage_gets_its_share_of_the_time_left():
     clock.now = 2.0  # stage 1 used 2 of its 10 s: the rest passes on
     assert budget.stage_end(0.45, 0.9) == pytest.approx(2 + 98 * 0.5)
     clock.now = 120.0
-    assert budget.left() == -20 and budget.stage_end(0.15, 0.15) == 120.0
+    assert budget.left() == -20 and budget.stage_end(0.15, 0.15) == 100.0  # never past the deadline
 
 
 def test_a_stage_out_of_time_stops_cleanly_and_the_next_stage_still_runs(tmp_path):
@@ -155,7 +155,7 @@ def test_the_command_refuses_without_cuda(tmp_path):
 def test_the_stages_run_in_the_order_of_the_issue():
     args = dc.parse_args(["--out", "r"])
     stages = dc.stages(args)
-    assert [s.name[0] for s in stages] == ["1", "2", "3", "4"] and sum(s.share for s in stages) == pytest.approx(1)
+    assert [s.name[0] for s in stages] == ["1", "2", "3", "4", "5"] and sum(s.share for s in stages) == pytest.approx(1)
     labels = [label for label, _ in stages[1].items]
     assert labels[:3] == ["da2-s 518x518 eager", "da2-l 518x518 eager", "dpt-l 512x512 eager"]
     assert [label for label, _ in stages[2].items] == ["da2-s none", "da2-l none", "da2-s bf16", "da2-l bf16"]
@@ -197,3 +197,41 @@ def test_ddp_smoke_runs_the_trainer_in_a_one_process_world():
     row = dc.ddp_smoke(TINY["da"], (28, 28), 2, steps=1, device="cpu", backend="gloo")
     assert row["ok"] and row["backend"] == "gloo" and row["rank / world"] == "0 / 1"
     assert not torch.distributed.is_initialized()  # the group is destroyed again
+
+
+def test_every_item_calls_its_measurement_with_its_own_arguments(monkeypatch):
+    calls = []
+    monkeypatch.setattr(dc, "inference_rows", lambda *a: calls.append(("infer", *a)) or [])
+    monkeypatch.setattr(dc, "device_step_cost", lambda *a: calls.append(("train", *a)) or {})
+    monkeypatch.setattr(dc, "ddp_smoke", lambda *a: calls.append(("ddp", *a)) or {})
+    args = dc.parse_args(["--out", "r", "--rounds", "5", "--train-rounds", "3", "--batches", "1", "4"])
+    for stage in dc.stages(args)[1:]:
+        for _, rows in stage.items:
+            list(rows())
+    assert calls[0] == ("infer", "da2-s", (518, 518), [1, 4], ["fp32", "bf16"], 5, None)
+    assert calls[2] == ("infer", "dpt-l", (512, 512), [1, 4], ["fp32", "bf16"], 5, None)
+    assert calls[-4:] == [("infer", "da2-s", (518, 518), [1], ["bf16"], 5, "inductor"),
+                          ("infer", "da2-s", (518, 518), [1], ["fp32"], 5, "inductor"),
+                          ("infer", "da2-l", (518, 518), [1], ["bf16"], 5, "inductor"),
+                          ("infer", "dpt-l", (512, 512), [1], ["bf16"], 5, "inductor")]
+    assert [c[1:] for c in calls if c[0] == "train"] == [
+        ("da2-s", (518, 518), 4, 3, "none"), ("da2-l", (518, 518), 4, 3, "none"),
+        ("da2-s", (518, 518), 4, 3, "bf16"), ("da2-l", (518, 518), 4, 3, "bf16")]
+    assert calls[-5][0] == "ddp"
+
+
+def test_main_on_a_pretend_gpu_writes_the_whole_report(tmp_path, monkeypatch, capsys):
+    fake_cuda(monkeypatch)
+    monkeypatch.setattr(dc, "cuda_available", lambda: True)  # all work below runs on the CPU
+    monkeypatch.setattr(dc, "device_info", lambda: {"gpu": "pretend", "driver": "0"})
+    monkeypatch.setattr(dc, "free_gpu", lambda: None)
+    tiny = [dc.Stage("2. inference", 0.6, [("tiny eager", lambda: dc.inference_rows(
+                TINY["da"], (28, 28), [1], ["fp32"], 2, device="cpu"))]),
+            dc.Stage("3. training", 0.2, [("tiny", lambda: [dc.device_step_cost(TINY["da"], (28, 28), 2, 1, device="cpu")])]),
+            dc.Stage("4. ddp", 0.2, [("gloo", lambda: [dc.ddp_smoke(TINY["da"], (28, 28), 2, 1, "cpu", "gloo")])])]
+    monkeypatch.setattr(dc, "stages", lambda args: tiny)
+    assert dc.main(["--out", str(tmp_path / "r"), "--budget-s", "120"]) == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["complete"] and report["device"]["gpu"] == "pretend"
+    assert [len(s["rows"]) for s in report["stages"]] == [1, 1, 1]
+    assert "## 4. ddp: done" in capsys.readouterr().out
