@@ -398,8 +398,8 @@ def main_cuda(args: argparse.Namespace) -> None:
     print(f"# device: {gpu_name()}; m={args.m}, {args.rounds} interleaved rounds, CUDA-event times")
     rows = []
     for name in list(MODELS) if args.all else args.models:
-        base, tok, tokens = device_pair(name, "cuda", args.m)
-        for dtype in args.dtypes:  # fp32 first: the cast to bf16 is one-way
+        base, tok, tokens = device_pair(name, args.device, args.m)
+        for dtype in sorted(args.dtypes, key=list(DTYPES).index):  # fp32 first: the cast to bf16 is one-way
             base.model.to(DTYPES[dtype])
             tok.model.to(DTYPES[dtype])
             for size in PAPER_SIZES if args.all else args.sizes:

@@ -266,6 +266,8 @@ def _ddp_worker(rank: int, world: int, threads: int, size, batch: int, steps: in
         keep_freed_memory()  # a spawned process starts with glibc's defaults
     torch.set_num_threads(threads)
     where = None if device == "cpu" else f"cuda:{rank}"  # one GPU per process
+    if where is not None:
+        torch.cuda.set_device(rank)  # NCCL talks to the current device: each rank its own
     if world > 1:
         dist.init_process_group("gloo" if device == "cpu" else "nccl", init_method=init, rank=rank, world_size=world)
     adapter = build("da2-s", image_size=size[0], device=where)

@@ -118,3 +118,18 @@ def test_make_run_builds_on_the_device_with_the_trainers_autocast():
     run = train_cost.make_run("tokens", SIZE["da"], 2, spec=TINY["da"], device="cpu", amp="bf16")
     assert run.cfg.amp == "bf16" and run.adapter.device.type == "cpu" and run.lean
     assert train_cost.step(run, train_cost.images(2, SIZE["da"])) > 0
+
+
+def test_overhead_cuda_main_prints_one_table_row_per_measurement(monkeypatch, capsys):
+    fake_cuda(monkeypatch)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # parsing only; the run below is on the CPU
+    monkeypatch.setattr(overhead, "MODELS", {"tiny": TINY["da"]})
+    monkeypatch.setattr(overhead, "gpu_name", lambda: "pretend GPU")
+    args = overhead.parse_args(["--models", "tiny", "--sizes", "28x28", "--modes", "eager", "--dtypes", "bf16", "fp32",
+                                "--batch", "1", "2", "--rounds", "2"])
+    args.device = "cpu"
+    overhead.main_cuda(args)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# device: pretend GPU") and lines[1].startswith("| model | size | dtype |")
+    rows = [line.split(" | ") for line in lines[3:]]
+    assert [(r[2], r[4]) for r in rows] == [("float32", "1"), ("float32", "2"), ("bfloat16", "1"), ("bfloat16", "2")]
