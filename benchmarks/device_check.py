@@ -38,6 +38,7 @@ import json
 import os
 import platform
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -147,6 +148,7 @@ def run_stages(stages: list[Stage], budget: Budget, report: dict[str, Any], out:
         except BudgetExceeded:
             entry["status"] = "stopped: its time ran out"
             entry["not finished"] = [label for label, _ in stage.items if label not in finished]
+        cleanup()  # again, now that the exception (and the frames it held) is gone
         entry["seconds"] = budget.clock() - t0
         write_report(out, report)
     report["elapsed_s"] = budget.clock() - budget.start
@@ -247,11 +249,10 @@ def device_step_cost(spec: Any, size: tuple[int, int], batch: int, rounds: int =
         _, top = devices.cuda_peak_bytes(lambda: step(runs[v], x))
         peak[v] = top - others
     times = time_steps(runs, x, rounds, gpu_s)
-    med = {v: sorted(t)[len(t) // 2] for v, t in times.items()}
-    ratios = sorted(a / b for a, b in zip(times["tokens"], times["finetune"]))
+    med = {v: statistics.median(t) for v, t in times.items()}
     return {"model": spec if isinstance(spec, str) else "custom", "size": f"{size[0]}x{size[1]}", "amp": amp,
             "batch": batch, "rounds": rounds, "tokens s": med["tokens"], "finetune s": med["finetune"],
-            "time ratio": ratios[len(ratios) // 2],
+            "time ratio": statistics.median(a / b for a, b in zip(times["tokens"], times["finetune"])),
             "tokens peak MiB": peak["tokens"] / 2**20, "finetune peak MiB": peak["finetune"] / 2**20,
             "memory ratio": peak["tokens"] / peak["finetune"],
             "tokens img/s": batch / med["tokens"], "finetune img/s": batch / med["finetune"]}
