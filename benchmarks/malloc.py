@@ -19,7 +19,6 @@ import os
 import statistics
 import subprocess
 import sys
-from pathlib import Path
 
 SETTINGS = ("keep", "default")
 
@@ -33,7 +32,6 @@ def child(setting: str, steps: int) -> dict[str, float]:
 
     if setting == "keep":
         keep_freed_memory()
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import train_cost
     from geometry import timed  # warm-up, then the median of n runs
 

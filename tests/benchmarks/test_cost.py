@@ -5,8 +5,8 @@ import torch
 
 pytest.importorskip("transformers")
 
-import overhead  # noqa: E402
-import train_cost  # noqa: E402
+import overhead
+import train_cost
 
 TINY = {
     "da": dict(family="da", hidden=32, depth=2, heads=2, out=[1, 2], neck=[16, 32], fusion=16),
