@@ -48,7 +48,7 @@ class SandboxTrainConfig:
         return dataclasses.asdict(self)
 
 
-def _normalized_disparity(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def normalized_disparity(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``1 / depth`` on ``mask`` (0 elsewhere), divided per image by its masked mean."""
     disp = torch.where(mask, 1.0 / depth.clamp_min(1e-3), torch.zeros_like(depth))
     mean = disp.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
@@ -145,7 +145,7 @@ def train_sandbox(
         images = torch.where(flip[:, None, None, None], images.flip(-1), images)
         depth = torch.where(flip[:, None, None], depth.flip(-1), depth)
         mask = torch.where(flip[:, None, None], mask.flip(-1), mask)
-        gt = _normalized_disparity(depth, mask)
+        gt = normalized_disparity(depth, mask)
         for group in opt.param_groups:
             group["lr"] = lr_at(step)
         pred = model(images)

@@ -1,0 +1,113 @@
+"""The capacity ladder (issue 10, item 3) on the sandbox: oracle rows, recipe rows, rectify rows.
+
+    python benchmarks/capacity_ladder.py --out runs/ladder.json                 # every row, seed 0
+    python benchmarks/capacity_ladder.py --rows base "oracle: tokens m=8" --steps 100
+    python benchmarks/capacity_ladder.py --weights runs/all8.safetensors --families room street --seeds 0 1 2
+
+Rows are defined in ``tokenadapt_lab.ladder`` (same data, batches and step budget for all). Results
+go to ``--out`` after every row (re-running skips rows already there, so a killed run resumes), and
+the table is printed: AbsRel by the library's protocol (ray distance, scale-and-shift in inverse ray
+distance), the share of the base model's fisheye gap each row closes, perspective AbsRel with the
+adapter off, and AbsRel by angle from the axis on the widest lens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from tokenadapt.synthetic import load_sandbox_model
+from tokenadapt_lab.ladder import ROWS, LadderConfig, gap_closed, make_sets, run_row
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    defaults = LadderConfig()
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rows", nargs="+", default=ROWS, help="rows to run (default: all)")
+    p.add_argument("--weights", type=Path, default=None, help="sandbox weights (default: the shipped model)")
+    p.add_argument("--families", nargs="+", default=list(defaults.families))
+    p.add_argument("--lenses", type=float, nargs="+", default=list(defaults.lenses), help="equidistant test lenses")
+    p.add_argument("--steps", type=int, default=defaults.steps)
+    p.add_argument("--train-images", type=int, default=defaults.train_images)
+    p.add_argument("--test-images", type=int, default=defaults.test_images)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, default=Path("runs/ladder.json"), help="results JSON (resumable)")
+    return p.parse_args(argv)
+
+
+def table(results: dict[str, dict], cfg: LadderConfig) -> str:
+    """Markdown: mean ± std over seeds of AbsRel and gap closed per family and lens."""
+    seeds = sorted(results)
+    first = results[seeds[0]]
+    lenses = [f"kb-{int(f)}" for f in cfg.lenses]
+    cols = [f"{fam} {lens}" for fam in cfg.families for lens in lenses]
+    head = ["row", "trained params", "off = base"] + [f"{c} AbsRel (gap closed)" for c in cols] + [
+        f"{fam} persp. (off)" for fam in cfg.families] + [f"{cfg.families[0]} {lenses[-1]} by angle 0-30 / 30-60 / 60-90"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def stat(values: list[float], pct: bool = False) -> str:
+        values = [v for v in values if not math.isnan(v)]
+        if not values:
+            return "-"
+        scale = 100 if pct else 1
+        mean = statistics.fmean(values) * scale
+        sd = statistics.stdev(values) * scale if len(values) > 1 else 0.0
+        return f"{mean:.0f}%" + (f" ± {sd:.0f}" if len(values) > 1 else "") if pct else (
+            f"{mean:.3f}" + (f" ± {sd:.3f}" if len(values) > 1 else ""))
+
+    for row in first:
+        runs = [results[s][row] for s in seeds if row in results[s] and "base" in results[s]]
+        if not runs:
+            continue
+        cells = [row, f"{runs[0]['trained_parameters']:,}", "yes" if runs[0]["switchable"] else "no"]
+        for fam in cfg.families:
+            for lens in lenses:
+                ab = stat([r["tests"][f"{fam}/{lens}"]["abs_rel"] for r in runs])
+                closed = stat([gap_closed(results[s], row, fam, lens) for s in seeds if row in results[s]], pct=True)
+                cells.append(f"{ab} ({closed})")
+        cells += [stat([r["tests"][f"{fam}/perspective"]["abs_rel"] for r in runs]) for fam in cfg.families]
+        bins = runs[0]["tests"][f"{cfg.families[0]}/{lenses[-1]}"].get("bins", {})
+        cells.append(" / ".join(f"{bins[b]['abs_rel']:.3f}" if b in bins else "-" for b in ("0-30", "30-60", "60-90")))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    unknown = [r for r in args.rows if r not in ROWS]
+    if unknown:
+        print(f"capacity_ladder: unknown rows {unknown}; known: {ROWS}", file=sys.stderr)
+        return 2
+    rows = ["base", *[r for r in args.rows if r != "base"]]  # gap closed needs the base row
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    base_model = load_sandbox_model(args.weights)
+    for seed in args.seeds:
+        cfg = LadderConfig(families=tuple(args.families), lenses=tuple(args.lenses), steps=args.steps,
+                           train_images=args.train_images, test_images=args.test_images, seed=seed)
+        done = results.setdefault(str(seed), {})
+        todo = [r for r in rows if r not in done]
+        if not todo:
+            continue
+        sets = make_sets(cfg)
+        for row in todo:
+            torch.manual_seed(seed)
+            done[row] = run_row(row, base_model, sets, cfg)
+            args.out.write_text(json.dumps(results, indent=1, default=float))
+            print(f"seed {seed} {row}: {done[row]['seconds']:.0f} s", flush=True)
+    cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
+    print(table(results, cfg))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
