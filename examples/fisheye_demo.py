@@ -5,9 +5,11 @@
 2. trains calibration tokens self-supervised on the perspective renders only (paper Eq. 3),
 3. trains the full fine-tuning baseline with the same loss and data,
 4. evaluates base / +tokens / rectify / fine-tune on held-out *ray-cast* fisheye renders of both
-   families (never warps of perspective images) and on perspective renders,
-5. prints one table, checks that tokens off equals the base model bit for bit, and writes a
-   figure (input | ground truth | base | +tokens | error).
+   families (never warps of perspective images) and on perspective renders, by the library's
+   protocol: fisheye depth compared as ray distance, aligned by scale and shift in inverse ray
+   distance, errors also by angle from the optical axis,
+5. prints the tables, checks that tokens off equals the base model bit for bit, and writes a
+   figure (input | ground truth | base | +tokens | error, and AbsRel by angle from the axis).
 
 Run: python examples/fisheye_demo.py [--quick] [--out demo_out]
 """
@@ -50,39 +52,68 @@ def table(results: dict, names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def figure(model, tests, out: Path, tokens_model) -> Path:
+BINS = ("0-30", "30-60", "60-90", ">90")
+
+
+def angle_table(results: dict, names: list[str]) -> str:
+    """AbsRel by angle from the optical axis (degrees) on the fisheye test sets."""
+    lines = ["| test set | variant | " + " | ".join(BINS) + " |", "|---|---|" + "---|" * len(BINS)]
+    for name in names:
+        for v in VARIANTS:
+            bins = results[v][name].get("bins", {})
+            cells = [f"{bins[b]['abs_rel']:.3f}" if b in bins and bins[b].get("valid_pixels") else "-" for b in BINS]
+            lines.append(f"| {name} | {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def figure(model, tests, out: Path, tokens_model, results: dict) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tokenadapt.recipe.align import align
-    from tokenadapt.recipe.metrics import valid_mask
+    from tokenadapt.recipe import compare
 
-    names = [n for n in tests if tests[n].fisheye][:4]
-    fig, axes = plt.subplots(len(names), 5, figsize=(10, 2.1 * len(names)))
+    names = [n for n in tests if tests[n].fisheye][:3]
+    fig, axes = plt.subplots(len(names) + 1, 5, figsize=(10, 2.1 * (len(names) + 1)))
     for row, name in enumerate(names):
         test = tests[name]
-        image, depth = test.images[:1], test.depth[:1]
-        valid = valid_mask(depth, test.valid[:1], max_depth=80.0)
+        image = test.images[:1]
         with torch.no_grad():
             preds = [ex.sandbox_adapter(m)(image) for m in (model, tokens_model)]
-        # Scale-and-shift aligned like the metrics, then shown as 1/z on the ground truth's colour scale.
-        base, tok = (align(p, depth, valid, output_kind="disparity", method="scale_shift", depth_cap=80.0)[0] for p in preds)
-        inv = [torch.where(valid[0], 1 / d.clamp_min(1e-3), torch.zeros_like(d)) for d in (depth[0], base, tok)]
-        err = torch.where(valid[0], (tok - depth[0]).abs() / depth[0].clamp_min(1e-3), torch.zeros_like(tok))
-        panels = [("input", image[0].permute(1, 2, 0), {}), ("ground truth 1/z", inv[0], {}),
-                  ("base 1/z (aligned)", inv[1], {}), ("+tokens 1/z (aligned)", inv[2], {}),
-                  ("+tokens AbsRel", err, {"vmin": 0.0, "vmax": 0.5})]
+        # Aligned like the metrics (scale and shift in inverse ray distance), shown as 1/r on the
+        # ground truth's colour scale.
+        runs = [compare(p, test.raydist[:1], test.valid[:1], output_kind="disparity", gt_kind="raydist",
+                        camera=test.cameras[0], depth_cap=80.0) for p in preds]
+        valid, gt = runs[0].valid[0], runs[0].gt[0]
+        inv = [torch.where(valid, 1 / d.clamp_min(1e-3), torch.zeros_like(d)) for d in (gt, runs[0].depth[0], runs[1].depth[0])]
+        err = torch.where(valid, (runs[1].depth[0] - gt).abs() / gt.clamp_min(1e-3), torch.zeros_like(gt))
+        panels = [("input", image[0].permute(1, 2, 0), None), ("ground truth 1/r", inv[0], None),
+                  ("base 1/r (aligned)", inv[1], None), ("+tokens 1/r (aligned)", inv[2], None),
+                  ("+tokens AbsRel", err, (0.0, 0.5))]
         vmax = float(inv[0].max())
-        for col, (title, img, kw) in enumerate(panels):
+        for col, (title, img, limits) in enumerate(panels):
             ax = axes[row, col]
             if col == 0:
                 ax.imshow(img.numpy())
             else:
-                ax.imshow(img.numpy(), cmap="magma", **(kw if kw else {"vmin": 0.0, "vmax": vmax}))
+                lo, hi = limits if limits else (0.0, vmax)
+                ax.imshow(img.numpy(), cmap="magma", vmin=lo, vmax=hi)
             ax.set_axis_off()
             ax.set_title(f"{name}\n{title}" if col == 0 else title, fontsize=7)
+    # Bottom row: AbsRel by angle from the axis, per fisheye test set and variant.
+    for col, ax in enumerate(axes[-1]):
+        if col >= len(names):
+            ax.set_axis_off()
+            continue
+        for v in VARIANTS:
+            bins = results[v][names[col]].get("bins", {})
+            xs = [b for b in BINS if b in bins and bins[b].get("valid_pixels")]
+            ax.plot(xs, [bins[b]["abs_rel"] for b in xs], marker="o", label=v)
+        ax.set_title(f"{names[col]}: AbsRel by angle (deg)", fontsize=7)
+        ax.tick_params(labelsize=6)
+        if col == 0:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     path = out / "fisheye_demo.png"
     fig.savefig(path, dpi=110)
@@ -121,7 +152,12 @@ def main() -> None:
         print(f"variant {variant} ...")
         results[variant] = ex.run_variant(variant, model, train_set, tests, cfg, out_dir=out, progress=variant in ("tokens", "finetune"))
     print()
+    print("AbsRel / δ1: fisheye sets compare ray distance (scale and shift fitted in inverse ray distance),")
+    print("perspective sets z-depth; rectify scores the pixels its pinhole view covers")
     print(table(results, list(tests)))
+    print()
+    print("AbsRel by angle from the optical axis (degrees):")
+    print(angle_table(results, [n for n in tests if tests[n].fisheye]))
 
     # Backward compatibility: with the tokens off, the patched model is the base model bit for bit.
     patched = ex.sandbox_adapter(copy.deepcopy(model))
@@ -132,7 +168,7 @@ def main() -> None:
         with tokens.disabled():
             off_out = patched(images)
     print(f"\nperspective check: tokens off equals the base model bit for bit: {torch.equal(base_out, off_out)}")
-    path = figure(model, tests, out, patched.model)
+    path = figure(model, tests, out, patched.model, results)
     print(f"figure: {path}; token file: {out / 'tokens' / 'tokens.safetensors'}")
     print(f"done in {time.perf_counter() - started:.0f} s")
 

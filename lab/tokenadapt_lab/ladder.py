@@ -215,7 +215,7 @@ def _oracle_train(adapter: Any, trainable: Trainable, sets: Sets, cfg: LadderCon
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        loss_value = float(loss)
+        loss_value = float(loss.detach())
     return loss_value
 
 

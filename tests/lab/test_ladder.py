@@ -1,0 +1,29 @@
+"""The capacity ladder at toy size: every kind of row trains, scores and leaves the base model alone."""
+
+import torch
+
+from tokenadapt.synthetic import SandboxConfig, SandboxDepthModel
+from tokenadapt_lab.ladder import LadderConfig, gap_closed, make_sets, run_row
+
+
+def test_rows_of_every_kind_run_and_switch_off_where_they_can():
+    torch.manual_seed(0)
+    model = SandboxDepthModel(SandboxConfig(depth=2, taps=(0, 1, 1, 1), embed_dim=48, num_heads=2)).eval()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = LadderConfig(families=("room",), lenses=(160.0,), train_images=8, test_images=2, steps=2, batch_size=4)
+    sets = make_sets(cfg)
+    assert sorted(sets.tests) == ["room/kb-160", "room/perspective"]
+    rows = ["base", "oracle: tokens m=8", "oracle: LoRA r=1 (attn)", "oracle: decoder+head (encoder frozen)",
+            "recipe + raydist + axis tilt 30-80", "rectify f -5%"]
+    results = {row: run_row(row, model, sets, cfg) for row in rows}
+    persp = results["base"]["tests"]["room/perspective"]["abs_rel"]
+    # switchable rows give the base model's perspective numbers exactly (the adapter is off there)
+    for row in ("oracle: tokens m=8", "oracle: LoRA r=1 (attn)", "recipe + raydist + axis tilt 30-80"):
+        assert results[row]["switchable"] and results[row]["tests"]["room/perspective"]["abs_rel"] == persp, row
+    assert not results["oracle: decoder+head (encoder frozen)"]["switchable"]
+    assert results["oracle: tokens m=8"]["trained_parameters"] == 2 * 8 * 48
+    assert results["oracle: LoRA r=1 (attn)"]["trained_parameters"] == 2 * (48 + 144 + 48 + 48)  # qkv and proj, r=1
+    assert "bins" in results["base"]["tests"]["room/kb-160"]
+    assert results["rectify f -5%"]["tests"]["room/kb-160"]["covered"] <= 1.0
+    assert isinstance(gap_closed(results, "oracle: tokens m=8", "room", "kb-160"), float)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # rows work on copies
