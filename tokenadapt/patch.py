@@ -9,10 +9,20 @@ the block, hooks included, sees the original sequence length.
 
 The replacement is a small callable object (not a bound method) so the patched
 model survives `copy.deepcopy` and `pickle` with the tokens still attached.
+
+Some blocks compute something sized by the sequence *inside* themselves (a
+relative-position bias, the attention map they return). A backend handles those
+with `Swap`s: its ``extend_args`` passes them under the reserved keyword `INNER`,
+and `TokenForward.original` replaces the named methods of those submodules for
+that one call only, restoring them afterwards. Nothing is swapped when the
+block runs without tokens, so the untouched model runs its exact op sequence.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import torch
@@ -25,6 +35,45 @@ class BlockRunner(Protocol):
     def run_block(
         self, block: nn.Module, index: int, x: torch.Tensor, args: tuple, kwargs: dict[str, Any]
     ) -> Any: ...
+
+
+INNER = "_tokenadapt_inner"  # reserved keyword: the Swaps for one call, popped before the block runs
+_MISSING = object()
+
+
+@dataclass(frozen=True)
+class Swap:
+    """Replace ``module.<name>`` with ``wrap(current method)`` for one block call.
+
+    Attributes:
+        module: a submodule of the block (e.g. its attention).
+        name: the method to replace, e.g. ``"forward"`` or ``"get_bias"``.
+        wrap: ``wrap(method) -> replacement``; the replacement usually calls
+            `method` and adapts its result to the longer sequence.
+    """
+
+    module: nn.Module
+    name: str
+    wrap: Callable[[Callable[..., Any]], Callable[..., Any]]
+
+
+@contextlib.contextmanager
+def swapped(swaps: Sequence[Swap]) -> Iterator[None]:
+    """Apply `swaps` (instance attributes shadowing the methods), then restore them."""
+    saved: list[tuple[Swap, Any]] = []
+    try:
+        for swap in swaps:
+            own = swap.module.__dict__.get(swap.name, _MISSING)
+            replacement = swap.wrap(getattr(swap.module, swap.name))
+            object.__setattr__(swap.module, swap.name, replacement)  # never a registered submodule
+            saved.append((swap, own))
+        yield
+    finally:
+        for swap, own in reversed(saved):
+            if own is _MISSING:
+                del swap.module.__dict__[swap.name]
+            else:
+                object.__setattr__(swap.module, swap.name, own)
 
 
 class TokenForward:
@@ -49,10 +98,14 @@ class TokenForward:
         return self.runner.run_block(self.block, self.index, x, args, kwargs)
 
     def original(self, *args: Any, **kwargs: Any) -> Any:
-        """Run the block exactly as it ran before patching."""
-        if self.own_forward is not None:
-            return self.own_forward(*args, **kwargs)
-        return type(self.block).forward(self.block, *args, **kwargs)
+        """Run the block as it ran before patching, with the `Swap`s passed
+        under `INNER` (by a backend's ``extend_args``) applied for this call."""
+        swaps = kwargs.pop(INNER, ())
+        forward = self.own_forward if self.own_forward is not None else type(self.block).forward.__get__(self.block)
+        if not swaps:
+            return forward(*args, **kwargs)
+        with swapped(swaps):
+            return forward(*args, **kwargs)
 
 
 def patched_forward(block: nn.Module) -> TokenForward | None:

@@ -1,50 +1,197 @@
-"""Hugging Face backend: ViT, Dinov2, Dinov2WithRegisters, DPT (ViT, hybrid and
-Dinov2 backbones) and Depth Anything.
+"""Hugging Face backend: the transformers vision encoders whose layers take a token sequence.
 
-All of these run a ModuleList of layers (``encoder.layer`` or ``layers``); the
-layer classes below are known to take a plain ``(B, N, C)`` sequence. transformers >= 5 records hidden
-states with forward hooks on these layer instances, which is why the core
-replaces each layer's ``forward`` instead of wrapping the layer: the hooks then
-see the stripped output.
+ViT, DeiT, ViTMAE, Dinov2 (+ registers), DINOv3 ViT, CLIP / SigLIP / SigLIP2
+vision towers, BEiT and Data2Vec-vision, and everything built on them (DPT,
+Depth Anything, ZoeDepth and DPT with a BEiT or DINOv2 backbone). Each layer
+class has a `_Layer` rule: which of its arguments are sized by the sequence and
+how they are extended for the tokens (see `extend`), and which submodules
+return an attention map that must lose the tokens' rows and columns.
 
-Nothing here imports transformers: models are recognised by module name.
+transformers >= 5 records hidden states and attention maps with forward hooks
+on the layer and attention instances, which is why the core replaces each
+layer's ``forward`` instead of wrapping the layer, and why attention maps are
+stripped inside the attention module's own call: the hooks see the original N.
+
+Notes per family:
+- ViTMAE: its embeddings shuffle the patches with random noise and, with
+  ``mask_ratio > 0``, keep only a random subset. The tokens are appended after
+  the kept patches and stripped again, so it runs, but every forward sees other
+  patches. As an encoder, build it with ``mask_ratio=0.0`` and pass
+  ``noise=torch.arange(num_patches).expand(B, -1)`` to keep the patch order.
+- SigLIP2: the per-sample padding mask is extended (the tokens attend to the
+  valid patches and the tokens, and every patch attends to them); mixed-camera
+  batches are refused, as the mask cannot be split by camera.
+- BEiT / Data2Vec-vision: shared or per-layer relative-position bias gets zero
+  rows and columns for the tokens. A user ``attention_mask`` given to
+  `BeitModel` is folded into the bias by transformers; its token rows are zero
+  too, so the tokens then also see padded keys.
+
+Nothing here imports transformers: models are recognised by class name.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
 from torch import nn
 
-from .registry import Backend, BlockSpec, infer_dim, register_backend
+from ..patch import INNER
+from .extend import modules_named, pad_bias, pad_bias_method, pad_key_mask, pad_rotary, strip_attention
+from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_split, reject_tensor_args
 
-_LAYER_CLASSES = {"ViTLayer", "Dinov2Layer", "Dinov2WithRegistersLayer", "DPTViTLayer"}
+Kind = Literal["key_mask", "bias", "rotary"]
+
+
+@dataclass(frozen=True)
+class _Layer:
+    """What one transformers layer class needs.
+
+    Attributes:
+        attention: submodule classes returning ``(output, attention_map)``.
+        args: the layer's sequence-sized arguments, by name, and how to extend them.
+        bias: per-layer relative-position-bias submodules (called with ``dim_size=``).
+    """
+
+    attention: frozenset[str]
+    args: dict[str, Kind] = field(default_factory=lambda: {"attention_mask": "key_mask"})
+    bias: frozenset[str] = frozenset()
+
+
+def _rule(*attention: str, **kw: object) -> _Layer:
+    return _Layer(frozenset(attention), **kw)  # type: ignore[arg-type]
+
+
+_LAYERS: dict[str, _Layer] = {
+    "ViTLayer": _rule("ViTAttention"),
+    "DeiTLayer": _rule("DeiTAttention"),
+    "ViTMAELayer": _rule("ViTMAEAttention"),
+    "Dinov2Layer": _rule("Dinov2Attention"),
+    "Dinov2WithRegistersLayer": _rule("Dinov2WithRegistersAttention"),
+    "DPTViTLayer": _rule("DPTSelfAttention"),
+    "CLIPEncoderLayer": _rule("CLIPAttention"),
+    "SiglipEncoderLayer": _rule("SiglipAttention"),
+    "Siglip2EncoderLayer": _rule("Siglip2Attention"),
+    "DINOv3ViTLayer": _rule("DINOv3ViTAttention", args={"attention_mask": "key_mask", "position_embeddings": "rotary"}),
+    "BeitLayer": _rule("BeitAttention", args={"attention_mask": "bias"}, bias=frozenset({"BeitRelativePositionBias"})),
+    "Data2VecVisionLayer": _rule(
+        "Data2VecVisionSelfAttention",
+        "Data2VecVisionSdpaSelfAttention",
+        args={"relative_position_bias": "bias"},
+        bias=frozenset({"Data2VecVisionRelativePositionBias"}),
+    ),
+}
+_WINDOWED = {"SwinLayer", "Swinv2Layer", "DonutSwinLayer", "MaskFormerSwinLayer", "HieraLayer"}
 
 
 def _is_hf(model: nn.Module) -> bool:
     return type(model).__module__.startswith("transformers.")
 
 
+@functools.lru_cache(maxsize=None)
+def _arg_names(cls: type) -> tuple[str, ...]:
+    """Names of a layer's positional parameters after ``(self, hidden_states)``."""
+    params = list(inspect.signature(cls.forward).parameters.values())[2:]
+    return tuple(p.name for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD))
+
+
+def _as_kwargs(block: nn.Module, args: tuple, kwargs: dict) -> dict:
+    names = _arg_names(type(block))
+    if len(args) > len(names):
+        raise NotImplementedError(f"{type(block).__name__} got {len(args)} positional arguments; expected at most {names}")
+    return {**dict(zip(names, args)), **kwargs}
+
+
+def _extend(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+    """`ExtendArgs` for the layers in `_LAYERS`: extend each sequence-sized argument, and
+    pass the `Swap`s that pad per-layer biases and strip returned attention maps."""
+    rule = _LAYERS[type(block).__name__]
+    owner = type(block).__name__
+    kwargs = _as_kwargs(block, args, kwargs)
+    extended = dict(kwargs)
+    for name, kind in rule.args.items():
+        value = kwargs.get(name)
+        if value is None:
+            continue
+        if kind == "key_mask":
+            extended[name] = pad_key_mask(value, m, owner)
+        elif kind == "bias":
+            extended[name] = pad_bias(value, m)
+        else:  # (cos, sin) rotary tables of the patches
+            extended[name] = pad_rotary(*value, m)
+    reject_tensor_args((), {k: v for k, v in kwargs.items() if k not in rule.args}, m, block)
+    swaps = strip_attention(modules_named(block, rule.attention), m)
+    swaps += pad_bias_method(modules_named(block, rule.bias), "forward", m, dim_size=True)
+    return (), {**extended, INNER: swaps}
+
+
+def _check_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+    """Mixed-camera batches share the layer's arguments across camera groups: only
+    arguments without a per-sample entry (biases ``(1, H, N, N)``, rotary tables) can be shared."""
+    rule = _LAYERS[type(block).__name__]
+    kwargs = _as_kwargs(block, args, kwargs)
+    for name, kind in rule.args.items():
+        value = kwargs.get(name)
+        if kind == "rotary" or not isinstance(value, torch.Tensor):
+            continue
+        if value.dim() == 2 or value.shape[0] > 1:  # (B, N) keep-mask or (B, 1, N, N) mask
+            raise NotImplementedError(
+                f"{type(block).__name__}: its {name} has one entry per sample (shape {tuple(value.shape)}) and "
+                "cannot be split by camera; run one camera per batch (tokens.use(name))"
+            )
+    reject_split((), {k: v for k, v in kwargs.items() if k not in rule.args}, block)
+
+
+def _layer_lists(model: nn.Module) -> list[tuple[str, nn.ModuleList]]:
+    """ModuleLists named ``layer``/``layers``, outside text towers (CLIP/SigLIP text encoders)."""
+    found = []
+    for name, module in model.named_modules():
+        if not (isinstance(module, nn.ModuleList) and len(module) and name.rsplit(".", 1)[-1] in ("layer", "layers")):
+            continue
+        if any(part.startswith("text") for part in name.split(".")):
+            continue
+        found.append((name, module))
+    return found
+
+
 def _resolve(model: nn.Module) -> BlockSpec:
     # Find the ModuleList of transformer layers by their class, not by path:
     # paths move between transformers versions (ViTModel's `encoder.layer` became `layers`).
-    lists = [
-        (name, module)
-        for name, module in model.named_modules()
-        if isinstance(module, nn.ModuleList) and len(module) and name.rsplit(".", 1)[-1] in ("layer", "layers")
-    ]
-    known = [(n, m) for n, m in lists if all(type(layer).__name__ in _LAYER_CLASSES for layer in m)]
+    name = type(model).__name__
+    if "TextModel" in name:
+        raise NotImplementedError(
+            f"Hugging Face {name} is a text encoder; calibration tokens adapt vision towers. "
+            "Pass the vision model (e.g. CLIPVisionModel) instead"
+        )
+    lists = _layer_lists(model)
+    known = [(n, m) for n, m in lists if all(type(layer).__name__ in _LAYERS for layer in m)]
     if len(known) == 1:
         items = tuple(known[0][1])
-        return BlockSpec(items, infer_dim(items), "hf")
-    if not known and lists:
-        classes = sorted({type(layer).__name__ for _, m in lists for layer in m})
+        return BlockSpec(items, infer_dim(items), "hf", _extend, _check_split)
+    classes = sorted({type(layer).__name__ for _, m in lists for layer in m})
+    windowed = sorted({type(module).__name__ for module in model.modules()} & _WINDOWED)
+    if not known and windowed:
         raise NotImplementedError(
-            f"Hugging Face {type(model).__name__} has layers of class {classes}, which are not known to "
-            f"take a plain token sequence (known: {sorted(_LAYER_CLASSES)}); pass blocks=[...] if they do"
+            f"Hugging Face {name} has windowed attention ({windowed}): each layer attends "
+            "within windows of the patch grid, and a calibration token has no place on the grid. Use a "
+            "plain-ViT backbone instead (DPT with a DINOv2 or BEiT backbone, Depth Anything)"
+        )
+    if not known and lists:
+        raise NotImplementedError(
+            f"Hugging Face {name} has layers of class {classes}, which are not known to "
+            f"take a plain token sequence (known: {sorted(_LAYERS)}); pass blocks=[...] if they do"
+        )
+    if len(known) > 1:
+        raise NotImplementedError(
+            f"Hugging Face {name} has {len(known)} separate transformer encoders ({[n for n, _ in known]}); one "
+            "token manager patches one encoder's layers. Pass blocks=[...] listing the layers of the encoders "
+            "to adapt, in a fixed order (layerwise or shared mode), or use its depth adapter"
         )
     raise NotImplementedError(
-        f"Hugging Face {type(model).__name__}: found {len(known)} transformer layer lists "
-        f"({[n for n, _ in known]}); supported: ViTModel, Dinov2Model, Dinov2Backbone, "
-        "Dinov2WithRegistersModel, DPTForDepthEstimation, DepthAnythingForDepthEstimation. "
+        f"Hugging Face {name}: found no transformer layer list; supported layer classes: {sorted(_LAYERS)}. "
         "Pass blocks=[...] to choose the blocks yourself"
     )
 

@@ -1,4 +1,5 @@
-"""timm backend: VisionTransformer (ViT, DeiT, DINOv2, SigLIP, ...) and Eva.
+"""timm backend: VisionTransformer (ViT, DeiT, DINOv2, SigLIP, ...), Eva, Beit and
+VisionTransformerRelPos.
 
 Eva-family models (eva02, ``*_rope_*``, DINOv3) rotate queries and keys of every
 token after the prefix with a rotary table sized for the patch grid. The
@@ -6,25 +7,66 @@ calibration tokens are positionless (paper Sec. 3.1), so we extend that table
 with the identity rotation (sin = 0, cos = 1) for the appended tokens: the
 patches rotate exactly as before and the tokens are not rotated at all.
 
-BEiT adds a relative-position bias of fixed size (patch grid + class token) to
-its attention logits; there is no position for a token without a place on the
-grid, so BEiT (and the relpos ViTs) raise `NotImplementedError`.
+Beit and VisionTransformerRelPos add a relative-position bias ``(..., N, N)`` to
+the attention logits, shared by all blocks (a block argument) or per block (a
+method of the attention). A token has no place on the grid, so the bias is
+extended with zero rows and columns: patches see exactly the bias they had and
+the tokens get none. The per-block bias methods are swapped for the call only
+(see `tokenadapt.patch.Swap`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
+from ..patch import INNER
+from .extend import pad_bias, pad_bias_method
 from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_split, reject_tensor_args
 
 # Classes whose blocks take (x) or (x, attn_mask=None) and nothing sized by N.
 _PLAIN = {"VisionTransformer", "VisionTransformerDistilled"}
 _ROPE = {"Eva"}
-_REFUSED = {
-    "Beit": "its relative-position bias is sized for the patch grid plus class token",
-    "VisionTransformerRelPos": "its relative-position bias is sized for the patch grid",
+
+
+@dataclass(frozen=True)
+class _RelPos:
+    """A relative-position-bias family: the block argument carrying the shared bias
+    ``(1?, H, N, N)``, and the attention's method returning a block's own bias
+    (on ``block.attn``, or on ``block.attn.<owner>`` when `owner` is set)."""
+
+    shared: str
+    method: str
+    owner: str | None = None
+
+    def extend(self, args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+        """`ExtendArgs`: pad the shared bias, and the block's own bias for this call, with zeros."""
+        bias = kwargs.get(self.shared)
+        if bias is None and args:
+            bias, args = args[0], args[1:]
+        rest = {k: v for k, v in kwargs.items() if k != self.shared}
+        reject_tensor_args(args, rest, m, block)
+        attn = getattr(block, "attn", None)
+        owner = getattr(attn, self.owner, None) if self.owner else attn
+        # Only swapped for the call; a block without its own bias never calls the method.
+        swaps = pad_bias_method([owner], self.method, m) if isinstance(owner, nn.Module) else []
+        if bias is not None:
+            rest[self.shared] = pad_bias(bias, m)
+        return args, {**rest, INNER: swaps}
+
+    def check_split(self, args: tuple, kwargs: dict, block: nn.Module) -> None:
+        """The biases have no batch dimension; any other tensor argument is refused."""
+        rest = {k: v for k, v in kwargs.items() if k != self.shared}
+        reject_split(args[1:] if self.shared not in kwargs else args, rest, block)
+
+
+_RELPOS = {
+    "Beit": _RelPos("shared_rel_pos_bias", "_get_rel_pos_bias"),
+    "VisionTransformerRelPos": _RelPos("shared_rel_pos", "get_bias", owner="rel_pos"),
 }
+_WINDOWED = {"SwinTransformer", "SwinTransformerV2", "SwinTransformerV2Cr", "Hiera", "MaxxVit", "MvitV2"}
 
 
 def _is_timm(model: nn.Module) -> bool:
@@ -57,21 +99,25 @@ def _check_rope_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
 
 def _resolve(model: nn.Module) -> BlockSpec:
     name = type(model).__name__
-    if name in _REFUSED:
+    if name in _WINDOWED:
         raise NotImplementedError(
-            f"timm {name} cannot take calibration tokens: {_REFUSED[name]}, so an appended "
-            "token has no bias entry. Use a ViT, DeiT, DINOv2, SigLIP or Eva model"
+            f"timm {name} has windowed or pooled attention over the patch grid; a calibration token has no "
+            "place on the grid. Use a ViT, DeiT, DINOv2, SigLIP, Eva, Beit or VisionTransformerRelPos model"
         )
     blocks = getattr(model, "blocks", None)
-    if name not in _PLAIN | _ROPE or not isinstance(blocks, (nn.ModuleList, nn.Sequential)):
+    supported = _PLAIN | _ROPE | set(_RELPOS)
+    if name not in supported or not isinstance(blocks, (nn.ModuleList, nn.Sequential)):
         raise NotImplementedError(
-            f"timm {name} is not a supported family (supported: {sorted(_PLAIN | _ROPE)}); "
+            f"timm {name} is not a supported family (supported: {sorted(supported)}); "
             "pass blocks=[...] to add_calibration_tokens if its blocks take a plain (B, N, C) sequence"
         )
     items = tuple(blocks)
     dim = int(getattr(model, "embed_dim", 0)) or infer_dim(items)
     if name in _ROPE:
         return BlockSpec(items, dim, "timm", _extend_rope, _check_rope_split)
+    if name in _RELPOS:
+        rule = _RELPOS[name]
+        return BlockSpec(items, dim, "timm", rule.extend, rule.check_split)
     return BlockSpec(items, dim, "timm")
 
 
