@@ -248,12 +248,12 @@ _MIXED_TUPLE = "return a tensor"
 _MIXED_MASK = "cannot be split by camera"
 
 CASES = [
-    Case("timm-vit", "timm", "VisionTransformer (ViT, DeiT, SigLIP, CLIP, ...)", _timm("vit_tiny_patch16_224", img_size=32, **_TINY, **_DYN), 32, 3, 48, _timm_run, dynamic=48),
+    Case("timm-vit", "timm", "VisionTransformer (ViT)", _timm("vit_tiny_patch16_224", img_size=32, **_TINY, **_DYN), 32, 3, 48, _timm_run, dynamic=48),
     Case("timm-deit-distilled", "timm", "VisionTransformerDistilled", _timm("deit_tiny_distilled_patch16_224", img_size=32, **_TINY), 32, 3, 48, _timm_run),
     Case("timm-dinov2", "timm", "VisionTransformer (DINOv2)", _timm("vit_small_patch14_dinov2", img_size=28, **_TINY, **_DYN), 28, 3, 48, _timm_run, dynamic=42),
     Case("timm-dinov2-reg", "timm", "VisionTransformer (DINOv2 + registers)", _timm("vit_small_patch14_reg4_dinov2", img_size=28, **_TINY), 28, 3, 48, _timm_run),
     Case("timm-siglip", "timm", "VisionTransformer (SigLIP)", _timm("vit_base_patch16_siglip_224", img_size=32, **_TINY), 32, 3, 48, _timm_run),
-    Case("timm-eva02", "timm", "Eva (EVA-02, rope ViTs, DINOv3)", _timm("eva02_tiny_patch14_224", img_size=28, **_TINY, **_DYN), 28, 3, 48, _timm_run, dynamic=42, note="rotary table: identity rotation for the tokens"),
+    Case("timm-eva02", "timm", "Eva (EVA-02)", _timm("eva02_tiny_patch14_224", img_size=28, **_TINY, **_DYN), 28, 3, 48, _timm_run, dynamic=42, note="rotary table: identity rotation for the tokens"),
     Case("timm-beit", "timm", "Beit (per-block relative-position bias)", _timm_relpos("beit_base_patch16_224", img_size=32, **_TINY), 32, 3, 48, _timm_run, note="bias: zero rows/columns for the tokens"),
     Case("timm-beit-shared", "timm", "Beit (shared relative-position bias)", _timm_relpos("beit_base_patch16_224", img_size=32, use_rel_pos_bias=False, use_shared_rel_pos_bias=True, **_TINY), 32, 3, 48, _timm_run),
     Case("timm-relpos", "timm", "VisionTransformerRelPos (per-block bias)", _timm_relpos("vit_relpos_base_patch16_224", img_size=32, **_TINY), 32, 3, 48, _timm_run),
@@ -267,7 +267,7 @@ CASES = [
     Case("hf-siglip", _HF, "SiglipVisionModel", _hf("SiglipVisionModel", lambda: _cfg("SiglipVisionConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
     Case("hf-siglip2", _HF, "Siglip2VisionModel", _hf("Siglip2VisionModel", lambda: _cfg("Siglip2VisionConfig", num_patches=16, image_size=None, **_EAGER)), 32, 3, 32, _siglip2_run, dynamic=24, attentions=True, mixed=_MIXED_MASK, note="padding mask extended; mixed-camera batches refused"),
     Case("hf-dinov2", _HF, "Dinov2Model", _hf("Dinov2Model", lambda: _dinov2_config(**_EAGER)), 28, 4, 32, dynamic=42, attentions=True),
-    Case("hf-dinov2-backbone", _HF, "Dinov2Backbone", _hf("Dinov2Backbone", lambda: _dinov2_config(out_features=["stage2", "stage4"])), 28, 4, 32),
+    Case("hf-dinov2-backbone", _HF, "Dinov2Backbone", _hf("Dinov2Backbone", lambda: _dinov2_config(out_features=["stage2", "stage4"])), 28, 4, 32, dynamic=42),
     Case("hf-dinov2-registers", _HF, "Dinov2WithRegistersModel", _hf("Dinov2WithRegistersModel", lambda: _dinov2_config(num_hidden_layers=3, num_register_tokens=2, **_EAGER)), 28, 3, 32, dynamic=42, attentions=True),
     Case("hf-dinov3", _HF, "DINOv3ViTModel", _hf("DINOv3ViTModel", _dinov3()), 32, 3, 32, dynamic=48, attentions=True, note="rotary table: identity rotation for the tokens"),
     Case("hf-dinov3-backbone", _HF, "DINOv3ViTBackbone", _hf("DINOv3ViTBackbone", _dinov3(out_features=["stage1", "stage3"])), 32, 3, 32, dynamic=48),
@@ -275,13 +275,13 @@ CASES = [
     Case("hf-beit-relpos", _HF, "BeitModel (per-layer relative-position bias)", _hf("BeitModel", _beit(use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, note="bias: zero rows/columns for the tokens"),
     Case("hf-beit-shared", _HF, "BeitModel (shared relative-position bias)", _hf("BeitModel", _beit(use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
     Case("hf-data2vec", _HF, "Data2VecVisionModel (per-layer bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, mixed=_MIXED_TUPLE, note="layers return tuples: mixed-camera batches refused"),
-    Case("hf-data2vec-shared", _HF, "Data2VecVisionModel (shared bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, attentions=True, mixed=_MIXED_TUPLE),
-    Case("hf-dpt-vit", _HF, "DPTForDepthEstimation (ViT)", _hf("DPTForDepthEstimation", _dpt_vit), 32, 4, 32),
+    Case("hf-data2vec-shared", _HF, "Data2VecVisionModel (shared bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, mixed=_MIXED_TUPLE),
+    Case("hf-dpt-vit", _HF, "DPTForDepthEstimation (ViT)", _hf("DPTForDepthEstimation", _dpt_vit), 32, 4, 32, dynamic=48),
     Case("hf-dpt-hybrid", _HF, "DPTForDepthEstimation (hybrid ViT)", _hf("DPTForDepthEstimation", _dpt_hybrid), 64, 4, 32),
-    Case("hf-dpt-dinov2", _HF, "DPTForDepthEstimation (DINOv2 backbone)", _hf("DPTForDepthEstimation", _dpt_dinov2), 28, 4, 32),
-    Case("hf-dpt-beit", _HF, "DPTForDepthEstimation (BEiT backbone)", _hf("DPTForDepthEstimation", _dpt_beit, True), 32, 4, 32),
-    Case("hf-zoedepth-beit", _HF, "ZoeDepthForDepthEstimation (BEiT backbone)", _hf("ZoeDepthForDepthEstimation", _zoedepth_beit, True), 32, 4, 32),
-    Case("hf-depth-anything", _HF, "DepthAnythingForDepthEstimation", _hf("DepthAnythingForDepthEstimation", _depth_anything), 28, 4, 32),
+    Case("hf-dpt-dinov2", _HF, "DPTForDepthEstimation (DINOv2 backbone)", _hf("DPTForDepthEstimation", _dpt_dinov2), 28, 4, 32, dynamic=42),
+    Case("hf-dpt-beit", _HF, "DPTForDepthEstimation (BEiT backbone)", _hf("DPTForDepthEstimation", _dpt_beit, True), 32, 4, 32, dynamic=48),
+    Case("hf-zoedepth-beit", _HF, "ZoeDepthForDepthEstimation (BEiT backbone)", _hf("ZoeDepthForDepthEstimation", _zoedepth_beit, True), 32, 4, 32, dynamic=48),
+    Case("hf-depth-anything", _HF, "DepthAnythingForDepthEstimation", _hf("DepthAnythingForDepthEstimation", _depth_anything), 28, 4, 32, dynamic=42),
 ]
 CASE_IDS = [c.name for c in CASES]
 
@@ -306,17 +306,17 @@ def _depth_pro() -> nn.Module:
 
 REFUSALS = [
     Refusal(
-        "hf-swin", _HF, "SwinModel, Swinv2Model (and DPT / UperNet on them)", _swin, "windowed attention",
+        "hf-swin", _HF, "SwinModel", _swin, "windowed attention",
         "each layer attends within windows of the patch grid; a token has no place on the grid",
         "a plain-ViT backbone: DPT with DINOv2 or BEiT, Depth Anything",
     ),
     Refusal(
-        "timm-swin", "timm", "SwinTransformer, SwinTransformerV2, Hiera, MaxxVit, MvitV2", _timm("swin_tiny_patch4_window7_224", img_size=32, window_size=4, depths=(1, 1), num_heads=(1, 2), embed_dim=16),
+        "timm-swin", "timm", "SwinTransformer", _timm("swin_tiny_patch4_window7_224", img_size=32, window_size=4, depths=(1, 1), num_heads=(1, 2), embed_dim=16),
         "windowed or pooled attention", "attention runs within windows / pooled grids; a token has no place on the grid",
         "a ViT, DeiT, DINOv2, SigLIP, Eva, Beit or VisionTransformerRelPos model",
     ),
     Refusal(
-        "hf-clip-text", _HF, "CLIPTextModel, SiglipTextModel", _hf("CLIPTextModel", lambda: _cfg("CLIPTextConfig", image_size=None, patch_size=None)),
+        "hf-clip-text", _HF, "CLIPTextModel", _hf("CLIPTextModel", lambda: _cfg("CLIPTextConfig", image_size=None, patch_size=None)),
         "text encoder", "calibration tokens adapt vision towers", "CLIPVisionModel / SiglipVisionModel",
     ),
     Refusal(

@@ -119,8 +119,9 @@ def resolve_blocks(model: nn.Module) -> BlockSpec:
             return backend.resolve(model)
     raise TypeError(
         f"no backend knows {type(model).__module__}.{type(model).__qualname__}; supported families: "
-        f"{registered_backends()} (timm VisionTransformer/DINOv2/DeiT, Hugging Face ViT, Dinov2, "
-        "Dinov2WithRegisters, DPT, Depth Anything). For your own architecture pass "
+        f"{registered_backends()} (timm VisionTransformer, Eva, Beit, VisionTransformerRelPos; Hugging Face "
+        "ViT, DeiT, ViTMAE, Dinov2, DINOv3, CLIP/SigLIP/SigLIP2 vision, BEiT, Data2Vec-vision and the DPT, "
+        "Depth Anything and ZoeDepth models on them; see docs/SUPPORT.md). For your own architecture pass "
         "blocks=[...] (the transformer blocks in order) or register a Backend"
     )
 
