@@ -84,13 +84,17 @@ def count_timm() -> tuple[int, int, collections.Counter]:
         if cls not in CANDIDATES:
             continue
         torch.manual_seed(0)
-        model = timm.create_model(name, pretrained=False, depth=1)
+        try:
+            model = timm.create_model(name, pretrained=False, depth=1)
+        except (AssertionError, ValueError, TypeError, IndexError):  # per-block settings: build it whole
+            model = timm.create_model(name, pretrained=False)
         size = model.pretrained_cfg.get("input_size", (3, 224, 224))
         images = torch.rand(1, *size)
-        verdict = check(model, lambda m: m(images))
+        verdict = check(model, lambda m, x=images: m(x))
         works += verdict == "ok"
         if verdict != "ok":
             failures[f"{cls}: {verdict}"] += 1
+            print(f"  {name}: {verdict}", flush=True)
     return works, len(classes), failures
 
 
@@ -105,7 +109,7 @@ def count_hf(families_path: Path) -> tuple[int, int, list[str]]:
     for name, build, size, run in setups:
         torch.manual_seed(0)
         images = torch.rand(2, 3, size, size, generator=torch.Generator().manual_seed(1))
-        if check(build(), lambda m: families.features(run(m, images))[0]) == "ok":
+        if check(build(), lambda m, r=run, x=images: families.features(r(m, x))[0]) == "ok":
             working.append(name)
     return len(working), len(setups), working
 
@@ -118,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tokenadapt from {ta.__file__}")
     start = time.perf_counter()
     works, total, working = count_hf(args.families)
-    print(f"Hugging Face setups: {works} of {total} work: {working}")
+    print(f"Hugging Face setups: {works} of {total} work: {working}", flush=True)
     if not args.skip_timm:
         works, total, failures = count_timm()
         print(f"timm model names: {works} of {total} work")

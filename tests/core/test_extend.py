@@ -7,7 +7,12 @@ from families import CASES, siglip2_inputs
 from torch import nn
 
 import tokenadapt as ta
-from tokenadapt.backends.extend import pad_bias, pad_key_mask, pad_rotary, strip_attention
+from tokenadapt.backends.extend import (
+    pad_bias,
+    pad_key_mask,
+    pad_rotary,
+    strip_attention,
+)
 from tokenadapt.patch import Swap, swapped
 
 _BY_NAME = {c.name: c for c in CASES}
@@ -26,10 +31,10 @@ def test_pad_key_mask_lets_everyone_see_the_tokens_and_tokens_see_the_valid_keys
     keep = torch.tensor([[1, 1, 1, 0], [1, 1, 0, 0]], dtype=torch.bool)  # (B, N) valid keys
     if dtype == torch.bool:
         mask = keep[:, None, None, :].expand(2, 1, 4, 4)
-        attend = lambda t: t  # noqa: E731
+        attend = lambda t: t
     else:
         mask = torch.where(keep, 0.0, torch.finfo(torch.float32).min)[:, None, None, :].expand(2, 1, 4, 4)
-        attend = lambda t: t == 0  # noqa: E731
+        attend = lambda t: t == 0
     padded = pad_key_mask(mask, 2, "Layer")
     assert padded.shape == (2, 1, 6, 6) and padded.dtype == dtype
     expected_keys = torch.cat([keep, torch.ones(2, 2, dtype=torch.bool)], dim=1)  # (B, N+M)
@@ -68,7 +73,7 @@ def test_swaps_last_one_call_and_restore_an_own_forward():
         assert attn(torch.zeros(1, 7, 4))[1].shape == (1, 2, 4, 4)
     assert "forward" not in attn.__dict__ and attn(torch.zeros(1, 7, 4))[1].shape == (1, 2, 7, 7)
 
-    own = lambda x: (x, None)  # noqa: E731  (another library's instance patch)
+    own = lambda x: (x, None)
     attn.forward = own
     with swapped([Swap(attn, "forward", lambda f: f)]):
         pass
@@ -139,3 +144,18 @@ def test_timm_beit_with_tokens_matches_a_hand_built_zero_padded_bias():
             x = type(block).forward(block, torch.cat([x, extra], dim=1), shared_rel_pos_bias=full)[:, :n]
         expected = model.norm(x)
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+def test_clip_model_takes_tokens_in_its_vision_tower_only():
+    from transformers import CLIPConfig, CLIPModel
+
+    small = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2}
+    torch.manual_seed(0)
+    model = CLIPModel(CLIPConfig(text_config=small, vision_config={**small, "image_size": 32, "patch_size": 8}, projection_dim=16)).eval()
+    images, ids = torch.rand(2, 3, 32, 32), torch.randint(0, 99, (2, 5))
+    with torch.no_grad():
+        base = model(input_ids=ids, pixel_values=images)
+        tokens = ta.add_calibration_tokens(model, m=2)
+        on = model(input_ids=ids, pixel_values=images)
+    assert tokens.blocks == tuple(model.vision_model.encoder.layers)
+    assert torch.equal(on.text_embeds, base.text_embeds) and not torch.equal(on.image_embeds, base.image_embeds)

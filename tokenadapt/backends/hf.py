@@ -40,8 +40,22 @@ import torch
 from torch import nn
 
 from ..patch import INNER
-from .extend import modules_named, pad_bias, pad_bias_method, pad_key_mask, pad_rotary, strip_attention
-from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_split, reject_tensor_args
+from .extend import (
+    modules_named,
+    pad_bias,
+    pad_bias_method,
+    pad_key_mask,
+    pad_rotary,
+    strip_attention,
+)
+from .registry import (
+    Backend,
+    BlockSpec,
+    infer_dim,
+    register_backend,
+    reject_split,
+    reject_tensor_args,
+)
 
 Kind = Literal["key_mask", "bias", "rotary"]
 
@@ -91,7 +105,7 @@ def _is_hf(model: nn.Module) -> bool:
     return type(model).__module__.startswith("transformers.")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _arg_names(cls: type) -> tuple[str, ...]:
     """Names of a layer's positional parameters after ``(self, hidden_states)``."""
     params = list(inspect.signature(cls.forward).parameters.values())[2:]

@@ -8,8 +8,9 @@ register a backend here.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import nn
@@ -57,7 +58,9 @@ class BlockSpec:
         dim: the token width F.
         family: the backend name that found them (recorded in token files).
         extend_args: adapts the block's extra call arguments to the longer
-            sequence (see `ExtendArgs`).
+            sequence (see `ExtendArgs`); it may add `tokenadapt.patch.Swap`s
+            under the keyword `tokenadapt.patch.INNER` for what the block
+            computes inside itself (a per-block bias, a returned attention map).
         check_split: raises if the block's extra arguments cannot be shared by
             the per-camera groups of a mixed batch.
     """

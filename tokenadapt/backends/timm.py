@@ -24,7 +24,14 @@ from torch import nn
 
 from ..patch import INNER
 from .extend import pad_bias, pad_bias_method
-from .registry import Backend, BlockSpec, infer_dim, register_backend, reject_split, reject_tensor_args
+from .registry import (
+    Backend,
+    BlockSpec,
+    infer_dim,
+    register_backend,
+    reject_split,
+    reject_tensor_args,
+)
 
 # Classes whose blocks take (x) or (x, attn_mask=None) and nothing sized by N.
 _PLAIN = {"VisionTransformer", "VisionTransformerDistilled"}
