@@ -4,7 +4,8 @@
     PYTHONPATH=/path/to/other/checkout python scripts/count_support.py --families tests/core/families.py
 
 A timm name "works" when `add_calibration_tokens` accepts the model (built with
-``depth=1``, random weights, default input size), a forward pass with tokens
+``depth=1``, random weights, default input size; names that cannot be built with
+``depth=1`` are listed and not counted as working), a forward pass with tokens
 keeps the output shape and changes the output, and ``tokens.disabled()`` gives
 the untouched output bit for bit. Names whose model class no backend lists are
 counted as not working without being built (their class is read by stopping
@@ -86,8 +87,11 @@ def count_timm() -> tuple[int, int, collections.Counter]:
         torch.manual_seed(0)
         try:
             model = timm.create_model(name, pretrained=False, depth=1)
-        except (AssertionError, ValueError, TypeError, IndexError):  # per-block settings: build it whole
-            model = timm.create_model(name, pretrained=False)
+        except (AssertionError, ValueError, TypeError, IndexError) as error:
+            # Per-block settings (e.g. a kv-head count per block): building it whole may not fit in memory.
+            failures[f"{cls}: not built with depth=1 ({type(error).__name__})"] += 1
+            print(f"  {name}: not built with depth=1: {str(error)[:80]}", flush=True)
+            continue
         size = model.pretrained_cfg.get("input_size", (3, 224, 224))
         images = torch.rand(1, *size)
         verdict = check(model, lambda m, x=images: m(x))
@@ -117,12 +121,14 @@ def count_hf(families_path: Path) -> tuple[int, int, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--families", type=Path, default=Path(__file__).resolve().parents[1] / "tests/core/families.py")
-    parser.add_argument("--skip-timm", action="store_true")
+    parser.add_argument("--skip-timm", action="store_true", help="count only the Hugging Face setups")
+    parser.add_argument("--skip-hf", action="store_true", help="count only the timm names")
     args = parser.parse_args(argv)
     print(f"tokenadapt from {ta.__file__}")
     start = time.perf_counter()
-    works, total, working = count_hf(args.families)
-    print(f"Hugging Face setups: {works} of {total} work: {working}", flush=True)
+    if not args.skip_hf:
+        works, total, working = count_hf(args.families)
+        print(f"Hugging Face setups: {works} of {total} work: {working}", flush=True)
     if not args.skip_timm:
         works, total, failures = count_timm()
         print(f"timm model names: {works} of {total} work")
