@@ -16,6 +16,11 @@ with `Swap`s: its ``extend_args`` passes them under the reserved keyword `INNER`
 and `TokenForward.original` replaces the named methods of those submodules for
 that one call only, restoring them afterwards. Nothing is swapped when the
 block runs without tokens, so the untouched model runs its exact op sequence.
+
+transformers >= 5 checkpoints a layer by wrapping its class ``forward`` and
+replays that forward during backward, after our call (and its swaps) ended. What
+the replay must see again is therefore installed with `install` instead: a
+wrapper that works from its own arguments, kept until `unpatch_block`.
 """
 
 from __future__ import annotations
@@ -93,6 +98,9 @@ class TokenForward:
         self.index = index
         self.runner = runner
         self.own_forward = own_forward
+        # (module, name, previous instance attribute or None), restored by unpatch_block.
+        # Data, not closures, so deepcopy maps the modules to the copy's.
+        self.installed: list[tuple[nn.Module, str, Any]] = []
 
     def __call__(self, x: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
         return self.runner.run_block(self.block, self.index, x, args, kwargs)
@@ -130,11 +138,37 @@ def patch_block(block: nn.Module, index: int, runner: BlockRunner) -> None:
     object.__setattr__(block, "forward", TokenForward(block, index, runner, own))
 
 
+def install(block: nn.Module, module: nn.Module, name: str, make: Callable[[Any], Any]) -> None:
+    """Set ``module.<name> = make(previous instance attribute or None)`` until
+    `unpatch_block(block)`; does nothing if it is already installed.
+
+    For wrappers that must also act when transformers replays a checkpointed
+    layer. They must work from their own arguments (the replay happens outside
+    any call of ours) and pass everything through unchanged when the block runs
+    without tokens. Make them callable objects, not closures, so deepcopy maps
+    the module they hold to the copy's.
+    """
+    forward = patched_forward(block)
+    if forward is None:
+        raise ValueError(f"{type(block).__name__} is not patched; install() only applies to patched blocks")
+    if any(m is module and n == name for m, n, _ in forward.installed):
+        return
+    own = module.__dict__.get(name)
+    object.__setattr__(module, name, make(own))
+    forward.installed.append((module, name, own))
+
+
 def unpatch_block(block: nn.Module) -> None:
-    """Restore the forward `block` had before `patch_block`."""
+    """Restore the forward `block` had before `patch_block`, and what `install` replaced."""
     forward = patched_forward(block)
     if forward is None:
         return
+    for module, name, own in reversed(forward.installed):
+        if own is None:
+            module.__dict__.pop(name, None)
+        else:
+            object.__setattr__(module, name, own)
+    forward.installed.clear()
     del block.__dict__["forward"]
     if forward.own_forward is not None:
         object.__setattr__(block, "forward", forward.own_forward)

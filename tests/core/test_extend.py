@@ -3,7 +3,7 @@ and swaps that last one call. Expectations are built by indexing, independently 
 
 import pytest
 import torch
-from families import CASES, siglip2_inputs
+from families import CASES, features, siglip2_inputs
 from torch import nn
 
 import tokenadapt as ta
@@ -159,3 +159,47 @@ def test_clip_model_takes_tokens_in_its_vision_tower_only():
         on = model(input_ids=ids, pixel_values=images)
     assert tokens.blocks == tuple(model.vision_model.encoder.layers)
     assert torch.equal(on.text_embeds, base.text_embeds) and not torch.equal(on.image_embeds, base.image_embeds)
+
+
+@pytest.mark.parametrize("name", ["hf-beit-relpos", "hf-data2vec", "hf-dinov3", "timm-beit", "timm-relpos"])
+def test_swaps_survive_gradient_checkpointing(name):
+    """Recomputed blocks extend their bias / rotary table again: same token gradients."""
+    case = _BY_NAME[name]
+    model, images = case.make()
+    tokens = ta.add_calibration_tokens(model, m=2, mode="single")
+
+    def grad():
+        tokens.zero_grad()
+        torch.manual_seed(5)  # the same drop-path / rotary jitter in both runs (the replay restores the RNG)
+        features(case.run(model, images))[0].square().sum().backward()
+        return tokens["default"].grad.clone()
+
+    model.train()
+    plain = grad()
+    if case.library == "timm":
+        model.set_grad_checkpointing(True)
+    else:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    torch.testing.assert_close(grad(), plain)
+
+
+def test_installed_bias_wrappers_follow_deepcopy_and_leave_with_remove():
+    import copy
+
+    case = _BY_NAME["hf-beit-relpos"]
+    model, images = case.make()
+    tokens = ta.add_calibration_tokens(model, m=2)
+    with torch.no_grad():
+        before = case.run(model, images).last_hidden_state  # installs the wrappers
+        clone = copy.deepcopy(model)
+        for key, param in clone.named_parameters():
+            if "relative_position_bias_table" in key:
+                param.zero_()
+        assert torch.equal(case.run(model, images).last_hidden_state, before)
+        assert not torch.equal(case.run(clone, images).last_hidden_state, before)
+    bias_modules = [m for m in model.modules() if type(m).__name__ == "BeitRelativePositionBias"]
+    assert all("forward" in m.__dict__ for m in bias_modules)
+    ta.get_calibration_tokens(clone).remove()
+    assert all("forward" in m.__dict__ for m in bias_modules)  # the original keeps its own
+    tokens.remove()
+    assert not any("forward" in m.__dict__ for m in bias_modules)

@@ -39,11 +39,10 @@ from typing import Literal
 import torch
 from torch import nn
 
-from ..patch import INNER
+from ..patch import INNER, install
 from .extend import (
     modules_named,
     pad_bias,
-    pad_bias_method,
     pad_key_mask,
     pad_rotary,
     strip_attention,
@@ -137,9 +136,30 @@ def _extend(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple,
         else:  # (cos, sin) rotary tables of the patches
             extended[name] = pad_rotary(*value, m)
     reject_tensor_args((), {k: v for k, v in kwargs.items() if k not in rule.args}, m, block)
-    swaps = strip_attention(modules_named(block, rule.attention), m)
-    swaps += pad_bias_method(modules_named(block, rule.bias), "forward", m, dim_size=True)
-    return (), {**extended, INNER: swaps}
+    for module in modules_named(block, rule.bias):  # kept: checkpointed layers replay after our call
+        install(block, module, "forward", lambda own, module=module: _BiasToLength(module, own))
+    return (), {**extended, INNER: strip_attention(modules_named(block, rule.attention), m)}
+
+
+class _BiasToLength:
+    """Forward of a BEiT / Data2Vec relative-position-bias module while the model has tokens.
+
+    The layer asks for the bias at its sequence length, ``dim_size``: with M
+    tokens that is ``window area + 1 + M``. The bias is computed for the grid
+    plus class token and padded with zeros for the M tokens; without tokens
+    the call passes through unchanged.
+    """
+
+    def __init__(self, module: nn.Module, own: object) -> None:
+        self.module = module
+        self.own = own
+
+    def __call__(self, window_size: tuple[int, int], interpolate_pos_encoding: bool = False, dim_size: int | None = None) -> torch.Tensor:
+        forward = self.own if self.own is not None else type(self.module).forward.__get__(self.module)
+        length = window_size[0] * window_size[1] + 1  # (B, H, length, length) without tokens
+        if dim_size is None or dim_size <= length:
+            return forward(window_size, interpolate_pos_encoding, dim_size=dim_size)
+        return pad_bias(forward(window_size, interpolate_pos_encoding, dim_size=length), dim_size - length)
 
 
 def _check_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
