@@ -33,8 +33,9 @@ gradients reach only the tokens, and that token files round-trip.
 - *Other sizes*: the model runs at another input size with tokens
   (`interpolate_pos_encoding=True`, timm `dynamic_img_size=True`, rotary or
   native variable sizes), tested; "—" where not tested.
-- *Attention maps*: `output_attentions=True` returns maps over the original
-  sequence, the tokens' rows and columns cut out, tested.
+- *Attention maps*: `output_attentions=True` (eager attention) returns maps
+  over the original sequence, the tokens' rows and columns cut out, tested;
+  timm models return no maps.
 - *Mixed cameras*: `tokens.use([...])` with one set per sample.
 
 """

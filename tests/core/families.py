@@ -71,7 +71,6 @@ class Case:
         size: square input size.
         dynamic: another input size the model runs at (interpolated position
             embeddings, rotary tables or native variable sizes), or None.
-        attentions: the model returns attention maps (``output_attentions=True``).
         mixed: None when mixed-camera batches work; else a fragment of the refusal.
         note: what the support table says besides "supported".
     """
@@ -85,9 +84,13 @@ class Case:
     dim: int
     run: Callable[..., Any] = _hf_run
     dynamic: int | None = None
-    attentions: bool = False
     mixed: str | None = None
     note: str = ""
+
+    @property
+    def attentions(self) -> bool:
+        """Returns attention maps with ``output_attentions=True`` (every transformers model, eager attention)."""
+        return self.library == "transformers"
 
     def make(self, seed: int = 0, batch: int = 2, size: int | None = None) -> tuple[nn.Module, torch.Tensor]:
         torch.manual_seed(seed)
@@ -259,23 +262,23 @@ CASES = [
     Case("timm-relpos", "timm", "VisionTransformerRelPos (per-block bias)", _timm_relpos("vit_relpos_base_patch16_224", img_size=32, **_TINY), 32, 3, 48, _timm_run),
     Case("timm-relpos-cls", "timm", "VisionTransformerRelPos (class token, MLP bias)", _timm_relpos("vit_relpos_base_patch16_clsgap_224", img_size=32, **_TINY), 32, 3, 48, _timm_run),
     Case("timm-relpos-shared", "timm", "VisionTransformerRelPos (shared bias)", _timm_relpos("vit_relpos_base_patch16_rpn_224", img_size=32, shared_rel_pos=True, **_TINY), 32, 3, 48, _timm_run),
-    Case("hf-vit", _HF, "ViTModel", _hf("ViTModel", lambda: _cfg("ViTConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-deit", _HF, "DeiTModel", _hf("DeiTModel", lambda: _cfg("DeiTConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-vit-mae", _HF, "ViTMAEModel (mask_ratio=0)", _hf("ViTMAEModel", lambda: _cfg("ViTMAEConfig", mask_ratio=0.0, **_EAGER)), 32, 3, 32, _mae_run, dynamic=48, attentions=True, note="pass noise=arange to keep the patch order"),
+    Case("hf-vit", _HF, "ViTModel", _hf("ViTModel", lambda: _cfg("ViTConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-deit", _HF, "DeiTModel", _hf("DeiTModel", lambda: _cfg("DeiTConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-vit-mae", _HF, "ViTMAEModel (mask_ratio=0)", _hf("ViTMAEModel", lambda: _cfg("ViTMAEConfig", mask_ratio=0.0, **_EAGER)), 32, 3, 32, _mae_run, dynamic=48, note="pass noise=arange to keep the patch order"),
     Case("hf-vit-mae-masked", _HF, "ViTMAEModel (mask_ratio>0)", _hf("ViTMAEModel", lambda: _cfg("ViTMAEConfig", mask_ratio=0.5, **_EAGER)), 32, 3, 32, _mae_run, note="tokens follow the kept patches; a random subset per forward"),
-    Case("hf-clip", _HF, "CLIPVisionModel", _hf("CLIPVisionModel", lambda: _cfg("CLIPVisionConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-siglip", _HF, "SiglipVisionModel", _hf("SiglipVisionModel", lambda: _cfg("SiglipVisionConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-siglip2", _HF, "Siglip2VisionModel", _hf("Siglip2VisionModel", lambda: _cfg("Siglip2VisionConfig", num_patches=16, image_size=None, **_EAGER)), 32, 3, 32, _siglip2_run, dynamic=24, attentions=True, mixed=_MIXED_MASK, note="padding mask extended; mixed-camera batches refused"),
-    Case("hf-dinov2", _HF, "Dinov2Model", _hf("Dinov2Model", lambda: _dinov2_config(**_EAGER)), 28, 4, 32, dynamic=42, attentions=True),
+    Case("hf-clip", _HF, "CLIPVisionModel", _hf("CLIPVisionModel", lambda: _cfg("CLIPVisionConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-siglip", _HF, "SiglipVisionModel", _hf("SiglipVisionModel", lambda: _cfg("SiglipVisionConfig", **_EAGER)), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-siglip2", _HF, "Siglip2VisionModel", _hf("Siglip2VisionModel", lambda: _cfg("Siglip2VisionConfig", num_patches=16, image_size=None, **_EAGER)), 32, 3, 32, _siglip2_run, dynamic=24, mixed=_MIXED_MASK, note="padding mask extended; mixed-camera batches refused"),
+    Case("hf-dinov2", _HF, "Dinov2Model", _hf("Dinov2Model", lambda: _dinov2_config(**_EAGER)), 28, 4, 32, dynamic=42),
     Case("hf-dinov2-backbone", _HF, "Dinov2Backbone", _hf("Dinov2Backbone", lambda: _dinov2_config(out_features=["stage2", "stage4"])), 28, 4, 32, dynamic=42),
-    Case("hf-dinov2-registers", _HF, "Dinov2WithRegistersModel", _hf("Dinov2WithRegistersModel", lambda: _dinov2_config(num_hidden_layers=3, num_register_tokens=2, **_EAGER)), 28, 3, 32, dynamic=42, attentions=True),
-    Case("hf-dinov3", _HF, "DINOv3ViTModel", _hf("DINOv3ViTModel", _dinov3()), 32, 3, 32, dynamic=48, attentions=True, note="rotary table: identity rotation for the tokens"),
+    Case("hf-dinov2-registers", _HF, "Dinov2WithRegistersModel", _hf("Dinov2WithRegistersModel", lambda: _dinov2_config(num_hidden_layers=3, num_register_tokens=2, **_EAGER)), 28, 3, 32, dynamic=42),
+    Case("hf-dinov3", _HF, "DINOv3ViTModel", _hf("DINOv3ViTModel", _dinov3()), 32, 3, 32, dynamic=48, note="rotary table: identity rotation for the tokens"),
     Case("hf-dinov3-backbone", _HF, "DINOv3ViTBackbone", _hf("DINOv3ViTBackbone", _dinov3(out_features=["stage1", "stage3"])), 32, 3, 32, dynamic=48),
-    Case("hf-beit", _HF, "BeitModel (absolute positions)", _hf("BeitModel", _beit(use_absolute_position_embeddings=True)), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-beit-relpos", _HF, "BeitModel (per-layer relative-position bias)", _hf("BeitModel", _beit(use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, note="bias: zero rows/columns for the tokens"),
-    Case("hf-beit-shared", _HF, "BeitModel (shared relative-position bias)", _hf("BeitModel", _beit(use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True),
-    Case("hf-data2vec", _HF, "Data2VecVisionModel (per-layer bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, mixed=_MIXED_TUPLE, note="layers return tuples: mixed-camera batches refused"),
-    Case("hf-data2vec-shared", _HF, "Data2VecVisionModel (shared bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, attentions=True, mixed=_MIXED_TUPLE),
+    Case("hf-beit", _HF, "BeitModel (absolute positions)", _hf("BeitModel", _beit(use_absolute_position_embeddings=True)), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-beit-relpos", _HF, "BeitModel (per-layer relative-position bias)", _hf("BeitModel", _beit(use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, note="bias: zero rows/columns for the tokens"),
+    Case("hf-beit-shared", _HF, "BeitModel (shared relative-position bias)", _hf("BeitModel", _beit(use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48),
+    Case("hf-data2vec", _HF, "Data2VecVisionModel (per-layer bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, mixed=_MIXED_TUPLE, note="layers return tuples: mixed-camera batches refused"),
+    Case("hf-data2vec-shared", _HF, "Data2VecVisionModel (shared bias)", _hf("Data2VecVisionModel", _beit("Data2VecVisionConfig", use_shared_relative_position_bias=True), True), 32, 3, 32, _hf_run_interpolate, dynamic=48, mixed=_MIXED_TUPLE),
     Case("hf-dpt-vit", _HF, "DPTForDepthEstimation (ViT)", _hf("DPTForDepthEstimation", _dpt_vit), 32, 4, 32, dynamic=48),
     Case("hf-dpt-hybrid", _HF, "DPTForDepthEstimation (hybrid ViT)", _hf("DPTForDepthEstimation", _dpt_hybrid), 64, 4, 32),
     Case("hf-dpt-dinov2", _HF, "DPTForDepthEstimation (DINOv2 backbone)", _hf("DPTForDepthEstimation", _dpt_dinov2), 28, 4, 32, dynamic=42),
