@@ -135,8 +135,8 @@ def _timm(name: str, **kw: Any) -> Build:
     return build
 
 
-_TINY = dict(depth=3, embed_dim=48, num_heads=2)
-_DYN = dict(dynamic_img_size=True)
+_TINY = {"depth": 3, "embed_dim": 48, "num_heads": 2}
+_DYN = {"dynamic_img_size": True}
 
 
 def _timm_relpos(name: str, **kw: Any) -> Build:
@@ -157,7 +157,7 @@ def _timm_relpos(name: str, **kw: Any) -> Build:
 def _cfg(cls_name: str, **kw: Any) -> Any:
     import transformers
 
-    base = dict(hidden_size=32, num_hidden_layers=3, num_attention_heads=2, intermediate_size=64, image_size=32, patch_size=8)
+    base = {"hidden_size": 32, "num_hidden_layers": 3, "num_attention_heads": 2, "intermediate_size": 64, "image_size": 32, "patch_size": 8}
     base.update(kw)
     return getattr(transformers, cls_name)(**base)
 
@@ -178,7 +178,7 @@ def _hf(model_cls: str, config: Callable[[], Any], random_bias: bool = False) ->
 
 
 def _dinov2_config(**kw: Any) -> Any:
-    base = dict(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, mlp_ratio=2, image_size=28, patch_size=7)
+    base = {"hidden_size": 32, "num_hidden_layers": 4, "num_attention_heads": 2, "mlp_ratio": 2, "image_size": 28, "patch_size": 7}
     base.update(kw)
     from transformers import Dinov2Config
 
@@ -186,7 +186,7 @@ def _dinov2_config(**kw: Any) -> Any:
 
 
 _STAGES = ["stage1", "stage2", "stage3", "stage4"]
-_DPT_HEAD = dict(neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16, reassemble_factors=[4, 2, 1, 0.5])
+_DPT_HEAD = {"neck_hidden_sizes": [8, 16, 32, 32], "fusion_hidden_size": 16, "reassemble_factors": [4, 2, 1, 0.5]}
 
 
 def _dpt_vit() -> Any:
@@ -245,7 +245,7 @@ def _dinov3(**kw: Any) -> Callable[[], Any]:
     return lambda: _cfg("DINOv3ViTConfig", num_register_tokens=2, attn_implementation="eager", **kw)
 
 
-_EAGER = dict(attn_implementation="eager")
+_EAGER = {"attn_implementation": "eager"}
 _HF = "transformers"
 _MIXED_TUPLE = "return a tensor"
 _MIXED_MASK = "cannot be split by camera"
@@ -298,7 +298,7 @@ def _swin() -> nn.Module:
 def _depth_pro() -> nn.Module:
     from transformers import DepthProConfig, DepthProForDepthEstimation
 
-    small = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, mlp_ratio=2, image_size=32, patch_size=8)
+    small = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "mlp_ratio": 2, "image_size": 32, "patch_size": 8}
     config = DepthProConfig(
         patch_size=32, patch_model_config=small, image_model_config=small, fov_model_config=small, use_fov_model=False,
         scaled_images_ratios=[0.5, 1.0], scaled_images_overlap_ratios=[0.0, 0.25], scaled_images_feature_dims=[16, 16],
