@@ -8,8 +8,9 @@ register a backend here.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import nn
@@ -57,7 +58,9 @@ class BlockSpec:
         dim: the token width F.
         family: the backend name that found them (recorded in token files).
         extend_args: adapts the block's extra call arguments to the longer
-            sequence (see `ExtendArgs`).
+            sequence (see `ExtendArgs`); it may add `tokenadapt.patch.Swap`s
+            under the keyword `tokenadapt.patch.INNER` for what the block
+            computes inside itself (a per-block bias, a returned attention map).
         check_split: raises if the block's extra arguments cannot be shared by
             the per-camera groups of a mixed batch.
     """
@@ -129,8 +132,9 @@ def resolve_blocks(model: nn.Module) -> BlockSpec:
             return backend.resolve(model)
     raise TypeError(
         f"no backend knows {type(model).__module__}.{type(model).__qualname__}; supported families: "
-        f"{registered_backends()} (timm VisionTransformer/DINOv2/DeiT, Hugging Face ViT, Dinov2, "
-        "Dinov2WithRegisters, DPT, Depth Anything). For your own architecture pass "
+        f"{registered_backends()} (timm VisionTransformer, Eva, Beit, VisionTransformerRelPos; Hugging Face "
+        "ViT, DeiT, ViTMAE, Dinov2, DINOv3, CLIP/SigLIP/SigLIP2 vision, BEiT, Data2Vec-vision and the DPT, "
+        "Depth Anything and ZoeDepth models on them; see docs/SUPPORT.md). For your own architecture pass "
         "blocks=[...] (the transformer blocks in order) or register a Backend"
     )
 
