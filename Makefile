@@ -1,6 +1,6 @@
 # Two entry points, each installs what it needs into .venv first.
 #   make demo        runs the main job (examples/fisheye_demo.py: the fisheye recipe on the synthetic world)
-#   make test        runs the test suite
+#   make test        runs ruff, mypy (core and backends) and the test suite
 #   make quickstart  the core API in one minute (examples/quickstart.py)
 PY ?= python3
 VENV := .venv
@@ -27,6 +27,8 @@ quickstart: install
 	$(BIN)/python examples/quickstart.py
 
 test: install
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest
 
 clean:

@@ -68,7 +68,7 @@ def check(model: torch.nn.Module, call) -> str:
             on = call(model)
             with tokens.disabled():
                 off = call(model)
-    except Exception as error:  # noqa: BLE001 (we report every failure)
+    except Exception as error:
         return f"{type(error).__name__}: {str(error)[:100]}"
     if on.shape != base.shape or torch.equal(on, base) or not torch.equal(off, base):
         return "wrong output"

@@ -38,7 +38,7 @@ class BlockRunner(Protocol):
     """What a patched block calls: the token manager."""
 
     def run_block(
-        self, block: nn.Module, index: int, x: torch.Tensor, args: tuple, kwargs: dict[str, Any]
+        self, block: nn.Module, index: int, x: torch.Tensor, args: tuple[Any, ...], kwargs: dict[str, Any]
     ) -> Any: ...
 
 

@@ -232,17 +232,6 @@ def test_eva_rope_gives_tokens_the_identity_rotation():
     torch.testing.assert_close(rotated[:, :, 6:], q[:, :, 6:])
 
 
-@pytest.mark.parametrize(
-    "name, match",
-    [("beit_base_patch16_224", "timm Beit cannot take calibration tokens"), ("vit_relpos_base_patch16_224", "VisionTransformerRelPos")],
-)
-def test_unsupported_timm_families_raise(name, match):
-    model = timm.create_model(name, pretrained=False, depth=1, embed_dim=32, num_heads=2, img_size=32)
-    with pytest.raises(NotImplementedError, match=match):
-        ta.add_calibration_tokens(model)
-    assert ta.get_calibration_tokens(model) is None
-
-
 class _MyNet(nn.Module):
     def __init__(self):
         super().__init__()

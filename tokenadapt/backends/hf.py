@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import functools
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -105,20 +106,20 @@ def _is_hf(model: nn.Module) -> bool:
 
 
 @functools.cache
-def _arg_names(cls: type) -> tuple[str, ...]:
+def _arg_names(cls: type[nn.Module]) -> tuple[str, ...]:
     """Names of a layer's positional parameters after ``(self, hidden_states)``."""
     params = list(inspect.signature(cls.forward).parameters.values())[2:]
     return tuple(p.name for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD))
 
 
-def _as_kwargs(block: nn.Module, args: tuple, kwargs: dict) -> dict:
-    names = _arg_names(type(block))
+def _as_kwargs(block: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
+    names = _arg_names(type(block))  # type: ignore[arg-type]  # classes hash by identity
     if len(args) > len(names):
         raise NotImplementedError(f"{type(block).__name__} got {len(args)} positional arguments; expected at most {names}")
     return {**dict(zip(names, args)), **kwargs}
 
 
-def _extend(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+def _extend(args: tuple[Any, ...], kwargs: dict[str, Any], m: int, block: nn.Module) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """`ExtendArgs` for the layers in `_LAYERS`: extend each sequence-sized argument, and
     pass the `Swap`s that pad per-layer biases and strip returned attention maps."""
     rule = _LAYERS[type(block).__name__]
@@ -134,11 +135,16 @@ def _extend(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple,
         elif kind == "bias":
             extended[name] = pad_bias(value, m)
         else:  # (cos, sin) rotary tables of the patches
-            extended[name] = pad_rotary(*value, m)
+            cos, sin = value
+            extended[name] = pad_rotary(cos, sin, m)
     reject_tensor_args((), {k: v for k, v in kwargs.items() if k not in rule.args}, m, block)
     for module in modules_named(block, rule.bias):  # kept: checkpointed layers replay after our call
-        install(block, module, "forward", lambda own, module=module: _BiasToLength(module, own))
+        install(block, module, "forward", functools.partial(_bias_to_length, module))
     return (), {**extended, INNER: strip_attention(modules_named(block, rule.attention), m)}
+
+
+def _bias_to_length(module: nn.Module, own: Callable[..., torch.Tensor] | None) -> _BiasToLength:
+    return _BiasToLength(module, own)
 
 
 class _BiasToLength:
@@ -150,19 +156,20 @@ class _BiasToLength:
     the call passes through unchanged.
     """
 
-    def __init__(self, module: nn.Module, own: object) -> None:
+    def __init__(self, module: nn.Module, own: Callable[..., torch.Tensor] | None) -> None:
         self.module = module
         self.own = own
 
     def __call__(self, window_size: tuple[int, int], interpolate_pos_encoding: bool = False, dim_size: int | None = None) -> torch.Tensor:
-        forward = self.own if self.own is not None else type(self.module).forward.__get__(self.module)
+        forward: Callable[..., torch.Tensor] = (
+            self.own if self.own is not None else type(self.module).forward.__get__(self.module))
         length = window_size[0] * window_size[1] + 1  # (B, H, length, length) without tokens
         if dim_size is None or dim_size <= length:
             return forward(window_size, interpolate_pos_encoding, dim_size=dim_size)
         return pad_bias(forward(window_size, interpolate_pos_encoding, dim_size=length), dim_size - length)
 
 
-def _check_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+def _check_split(args: tuple[Any, ...], kwargs: dict[str, Any], block: nn.Module) -> None:
     """Mixed-camera batches share the layer's arguments across camera groups: only
     arguments without a per-sample entry (biases ``(1, H, N, N)``, rotary tables) can be shared."""
     rule = _LAYERS[type(block).__name__]

@@ -17,10 +17,10 @@ from torch import nn
 
 # extend_args(args, kwargs, m, block) -> (args, kwargs): adapt a block's extra call
 # arguments (everything after the token sequence) to a sequence that is m longer.
-ExtendArgs = Callable[[tuple, dict, int, nn.Module], "tuple[tuple, dict[str, Any]]"]
+ExtendArgs = Callable[[tuple[Any, ...], dict[str, Any], int, nn.Module], "tuple[tuple[Any, ...], dict[str, Any]]"]
 
 
-def reject_tensor_args(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+def reject_tensor_args(args: tuple[Any, ...], kwargs: dict[str, Any], m: int, block: nn.Module) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """Default `ExtendArgs`: pass non-tensor arguments through, refuse tensors.
 
     A tensor argument (an attention mask, a position bias) is sized for the
@@ -37,7 +37,7 @@ def reject_tensor_args(args: tuple, kwargs: dict, m: int, block: nn.Module) -> t
     return args, kwargs
 
 
-def reject_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+def reject_split(args: tuple[Any, ...], kwargs: dict[str, Any], block: nn.Module) -> None:
     """Default check before a mixed-camera batch is split into per-camera groups:
     a tensor argument may be sized by the batch, and we cannot know how to split it."""
     for key, value in [*enumerate(args), *kwargs.items()]:
@@ -69,7 +69,7 @@ class BlockSpec:
     dim: int
     family: str
     extend_args: ExtendArgs = reject_tensor_args
-    check_split: Callable[[tuple, dict, nn.Module], None] = reject_split
+    check_split: Callable[[tuple[Any, ...], dict[str, Any], nn.Module], None] = reject_split
 
 
 @dataclass(frozen=True)
@@ -147,9 +147,8 @@ def infer_dim(blocks: tuple[nn.Module, ...]) -> int:
     """
     for module in blocks[0].modules():
         shape = getattr(module, "normalized_shape", None)
-        if isinstance(module, nn.LayerNorm) or (shape is not None and isinstance(module, nn.Module)):
-            if shape:
-                return int(shape[-1] if isinstance(shape, (tuple, list)) else shape)
+        if (isinstance(module, nn.LayerNorm) or shape is not None) and shape:
+            return int(shape[-1] if isinstance(shape, (tuple, list)) else shape)
     raise ValueError(
         f"cannot infer the token width of {type(blocks[0]).__name__}: it has no LayerNorm; pass dim=<embedding size>"
     )
@@ -163,7 +162,7 @@ def explicit_spec(blocks: object, dim: int | None) -> BlockSpec:
             "e.g. blocks=model.blocks"
         )
     try:
-        items = tuple(blocks)  # type: ignore[arg-type]
+        items: tuple[nn.Module, ...] = tuple(blocks)  # type: ignore[arg-type]
     except TypeError:
         raise TypeError(f"blocks={blocks!r} is not a list of modules") from None
     if not items or not all(isinstance(b, nn.Module) for b in items):

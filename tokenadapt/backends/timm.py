@@ -18,6 +18,7 @@ the tokens get none. The per-block bias methods are swapped for the call only
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -48,7 +49,7 @@ class _RelPos:
     method: str
     owner: str | None = None
 
-    def extend(self, args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+    def extend(self, args: tuple[Any, ...], kwargs: dict[str, Any], m: int, block: nn.Module) -> tuple[tuple[Any, ...], dict[str, Any]]:
         """`ExtendArgs`: pad the shared bias, and the block's own bias for this call, with zeros."""
         bias = kwargs.get(self.shared)
         if bias is None and args:
@@ -63,7 +64,7 @@ class _RelPos:
             rest[self.shared] = pad_bias(bias, m)
         return args, {**rest, INNER: swaps}
 
-    def check_split(self, args: tuple, kwargs: dict, block: nn.Module) -> None:
+    def check_split(self, args: tuple[Any, ...], kwargs: dict[str, Any], block: nn.Module) -> None:
         """The biases have no batch dimension; any other tensor argument is refused."""
         rest = {k: v for k, v in kwargs.items() if k != self.shared}
         reject_split(args[1:] if self.shared not in kwargs else args, rest, block)
@@ -80,7 +81,7 @@ def _is_timm(model: nn.Module) -> bool:
     return type(model).__module__.startswith("timm.")
 
 
-def _extend_rope(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[tuple, dict]:
+def _extend_rope(args: tuple[Any, ...], kwargs: dict[str, Any], m: int, block: nn.Module) -> tuple[tuple[Any, ...], dict[str, Any]]:
     """Pad Eva's rotary table ``(..., N_patch, 2·D)`` with m identity rotations."""
     rope = kwargs.get("rope")
     if rope is None and args:
@@ -96,7 +97,7 @@ def _extend_rope(args: tuple, kwargs: dict, m: int, block: nn.Module) -> tuple[t
     return args, {**rest, "rope": torch.cat([sin, cos], dim=-1)}
 
 
-def _check_rope_split(args: tuple, kwargs: dict, block: nn.Module) -> None:
+def _check_rope_split(args: tuple[Any, ...], kwargs: dict[str, Any], block: nn.Module) -> None:
     """The rotary table ``(N, 2D)`` or ``(H, N, 2D)`` is the same for every sample."""
     rope = kwargs.get("rope", args[0] if args else None)
     if rope is not None and rope.dim() > 3:

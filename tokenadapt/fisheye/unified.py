@@ -84,7 +84,7 @@ class UnifiedCamera(Camera):
         return not any(bool((self._params[n] != 0).any()) for n in ("p1", "p2"))
 
     @classmethod
-    def from_fov(cls, fov_deg: float, width: int, height: int, xi: float = 1.0) -> "UnifiedCamera":
+    def from_fov(cls, fov_deg: float, width: int, height: int, xi: float = 1.0) -> UnifiedCamera:
         """Square pixels, centred, no distortion, ``fov_deg`` spanning the image width (edge to edge)."""
         half = math.radians(fov_deg) / 2.0
         w = xi if xi <= 1.0 else 1.0 / xi
