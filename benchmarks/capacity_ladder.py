@@ -40,6 +40,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/ladder.json"), help="results JSON (resumable)")
+    p.add_argument("--merge", type=Path, nargs="*", default=[],
+                   help="more results files (e.g. rows run in another process) to add to the printed table")
+    p.add_argument("--table-only", action="store_true", help="print the table of --out and --merge; run nothing")
     return p.parse_args(argv)
 
 
@@ -90,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = ["base", *[r for r in args.rows if r != "base"]]  # gap closed needs the base row
     args.out.parent.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    base_model = load_sandbox_model(args.weights)
-    for seed in args.seeds:
+    base_model = None if args.table_only else load_sandbox_model(args.weights)
+    for seed in [] if args.table_only else args.seeds:
         cfg = LadderConfig(families=tuple(args.families), lenses=tuple(args.lenses), steps=args.steps,
                            train_images=args.train_images, test_images=args.test_images, seed=seed)
         done = results.setdefault(str(seed), {})
@@ -105,7 +108,11 @@ def main(argv: list[str] | None = None) -> int:
             args.out.write_text(json.dumps(results, indent=1, default=float))
             print(f"seed {seed} {row}: {done[row]['seconds']:.0f} s", flush=True)
     cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
-    print(table(results, cfg))
+    merged = {seed: dict(rows) for seed, rows in results.items()}
+    for extra in args.merge:
+        for seed, rows in json.loads(extra.read_text()).items():
+            merged.setdefault(seed, {}).update({k: v for k, v in rows.items() if k not in merged.get(seed, {})})
+    print(table(merged, cfg))
     return 0
 
 
