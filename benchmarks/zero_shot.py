@@ -10,7 +10,7 @@ view, and scores three predictions of the **ray distance** (the distance along e
 sound at any angle) on every pixel that hits a surface within ``--max-depth``:
 
 - ``model``: the model's relative inverse depth, aligned per image by scale and shift on the
-  ground-truth inverse ray distance (``align_on_inverse_raydist``);
+  ground-truth inverse ray distance (the library's protocol, ``tokenadapt.recipe.score_batch``);
 - ``ramp``: prior (a), constant + vertical ramp + radial bowl fitted per image by least squares
   on the ground-truth inverse ray distance itself (an upper bound on what knowing only "up is far,
   the centre is far" gives);
@@ -35,23 +35,6 @@ import torch
 CREDIBLE = 0.8  # model / prior AbsRel ratio at or below which a model is clearly better than the prior
 
 
-def align_on_inverse_raydist(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Per-image ``s * pred + t`` fitted by least squares to ``1 / raydist`` on ``mask``.
-
-    The alignment every relative prediction gets here (the model and the mean-map prior).
-
-    Args:
-        pred: ``(B, H, W)`` relative inverse depth.
-        raydist: ``(B, H, W)`` ground-truth ray distance, positive on ``mask``.
-        mask: ``(B, H, W)`` bool, the pixels that enter the fit.
-
-    Returns:
-        ``(B, H, W)`` aligned inverse ray distance.
-    """
-    ones = torch.ones_like(pred)
-    return fit_least_squares(torch.stack([pred, ones], 1), raydist, mask)
-
-
 def fit_least_squares(basis: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Per-image linear combination of ``basis (B, K, H, W)`` closest to ``1 / raydist`` on ``mask``, ``(B, H, W)``."""
     m = mask.double()[:, None]  # (B, 1, H, W)
@@ -71,19 +54,17 @@ def ramp_bowl_basis(b: int, h: int, w: int) -> torch.Tensor:
     return torch.stack([torch.ones_like(v), v, u * u + v * v])[None].expand(b, 3, h, w)
 
 
-def raydist_scores(inv_pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict:
-    """AbsRel and delta1 of ``1 / inv_pred`` (capped at ``max_depth``) against ``raydist`` on ``mask``, image means."""
-    pred = 1.0 / inv_pred.clamp_min(1.0 / max_depth)
-    gt = torch.where(mask, raydist, torch.ones_like(raydist))
-    m = mask.float()
-    count = m.sum((1, 2))
-    rel = ((pred - gt).abs() / gt * m).sum((1, 2)) / count.clamp_min(1)
-    good = ((torch.maximum(pred / gt, gt / pred) < 1.25).float() * m).sum((1, 2)) / count.clamp_min(1)
-    keep = count > 0
-    return {"abs_rel": float(rel[keep].mean()), "delta1": float(good[keep].mean()), "images": int(keep.sum())}
+def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict:
+    """AbsRel / delta1 of a relative inverse-depth map against ray distance, by the library's protocol
+    (`tokenadapt.recipe.score_batch`: fitted in inverse ray distance, per-image means)."""
+    from tokenadapt.recipe import mean_scores, score_batch
+
+    rows = score_batch(pred, raydist, mask, output_kind="disparity", gt_kind="raydist", depth="raydist",
+                       alignment="scale_shift", angle_bins=(), depth_cap=max_depth)
+    scores = mean_scores(rows)
+    return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"] - scores["unscored"]}
 
 
-@torch.no_grad()
 def score_family(model, family: str, camera, n: int, seed: int, max_depth: float) -> dict:
     """Model and both priors on ``n`` renders of ``family`` through ``camera``."""
     from tokenadapt.synthetic import SyntheticDepthDataset
@@ -97,10 +78,10 @@ def score_family(model, family: str, camera, n: int, seed: int, max_depth: float
     mean_map = torch.where(count > 0, inv.sum(0) / count.clamp_min(1), inv.sum() / mask.sum().clamp_min(1))
     b, h, w = raydist.shape
     return {
-        "model": raydist_scores(align_on_inverse_raydist(pred, raydist, mask), raydist, mask, max_depth),
+        "model": raydist_scores(pred, raydist, mask, max_depth),
+        # prior (a) is a least-squares fit to the truth that includes a constant: aligning it again is the identity
         "ramp": raydist_scores(fit_least_squares(ramp_bowl_basis(b, h, w), raydist, mask), raydist, mask, max_depth),
-        "mean map": raydist_scores(align_on_inverse_raydist(mean_map.expand(b, h, w), raydist, mask), raydist, mask,
-                                   max_depth),
+        "mean map": raydist_scores(mean_map.expand(b, h, w), raydist, mask, max_depth),
         "pixels_valid": float(mask.float().mean()),
     }
 
