@@ -62,7 +62,7 @@ def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor
     rows = score_batch(pred, raydist, mask, output_kind="disparity", gt_kind="raydist", depth="raydist",
                        alignment="scale_shift", angle_bins=(), depth_cap=max_depth)
     scores = mean_scores(rows)
-    return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"] - scores["unscored"]}
+    return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"]}  # scored images
 
 
 def score_family(model, family: str, camera, n: int, seed: int, max_depth: float) -> dict:
