@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 import torch
 
+from tokenadapt._dataclass import strict_from_dict
 from tokenadapt.recipe.align import ALIGNMENTS, Alignment, default_alignment, legacy_alignment
 
 __all__ = [
@@ -119,13 +120,9 @@ class ScoreOptions:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ScoreOptions:
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown score options {unknown}; expected some of {sorted(f.name for f in fields(cls))}")
-        data = dict(data)
-        if data.get("angle_bins") is not None:
-            data["angle_bins"] = tuple(float(b) for b in data["angle_bins"])
-        return cls(**data)
+        if isinstance(data, dict) and data.get("angle_bins") is not None:
+            data = {**data, "angle_bins": [float(b) for b in data["angle_bins"]]}  # "inf" as written by to_dict
+        return strict_from_dict(cls, data, what="score options", tuples=("angle_bins",))
 
     def with_overrides(self, **overrides: Any) -> ScoreOptions:
         """A copy with some fields replaced; an unknown name is an error that lists the fields."""

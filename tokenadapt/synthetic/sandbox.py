@@ -24,6 +24,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from tokenadapt._atomic import atomic_write
+from tokenadapt._dataclass import strict_from_dict
 from tokenadapt._version import __version__
 from tokenadapt.backends.registry import BlockSpec
 
@@ -48,14 +49,7 @@ class SandboxConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SandboxConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown SandboxConfig keys {unknown}; expected a subset of {sorted(known)}")
-        data = dict(data)
-        if "taps" in data:
-            data["taps"] = tuple(data["taps"])
-        return cls(**data)
+        return strict_from_dict(cls, data, what="SandboxConfig keys", tuples=("taps",))
 
 
 class _ResidualConv(nn.Module):
