@@ -127,7 +127,7 @@ def test_options_validate_and_round_trip() -> None:
     for kwargs, message in cases:
         with pytest.raises(ValueError, match=message):
             ScoreOptions(**kwargs)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=r"unknown score options \['depth_space'\]"):
+    with pytest.raises(ValueError, match=r"score options have unknown keys \['depth_space'\]"):
         ScoreOptions.from_dict({"depth_space": "native"})
     with pytest.raises(TypeError, match=r"unknown score options \['bins'\]"):
         ScoreOptions().with_overrides(bins=(0, 90))
