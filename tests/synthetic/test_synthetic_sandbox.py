@@ -53,7 +53,7 @@ def test_bad_inputs_raise():
         model(torch.rand(3, 32, 32))
     with pytest.raises(ValueError, match="taps"):
         SandboxDepthModel(SandboxConfig(depth=4, taps=(0, 1, 2, 4)))
-    with pytest.raises(ValueError, match="unknown SandboxConfig keys"):
+    with pytest.raises(ValueError, match="SandboxConfig options have unknown keys"):
         SandboxConfig.from_dict({"depth": 2, "width": 3})
 
 

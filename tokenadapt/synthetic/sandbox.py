@@ -49,7 +49,7 @@ class SandboxConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SandboxConfig:
-        return strict_from_dict(cls, data, what="SandboxConfig keys", tuples=("taps",))
+        return strict_from_dict(cls, data, what="SandboxConfig options", tuples=("taps",))
 
 
 class _ResidualConv(nn.Module):
