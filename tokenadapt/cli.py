@@ -2,6 +2,23 @@
 
 Run ``tokenadapt <command> --help`` for each command's options, or
 ``torchrun --nproc_per_node N -m tokenadapt train ...`` for several processes.
+
+Errors: a mistake in the command or its inputs ends with one line on stderr,
+``tokenadapt <command>: error: <what, the value, the fix>``, and one of these exit codes
+(``--debug`` shows the Python traceback instead):
+
+====  ==================================================================================
+0     done
+1     an unexpected error, i.e. a bug (the line says so; rerun with ``--debug`` and report it)
+2     bad command line or input: a flag's value, an option the model or data cannot take, a
+      folder that holds a different run, content that breaks a documented format
+3     a file or folder is missing or cannot be read: not found, no permission, truncated,
+      corrupt, not the format it claims, or a pickle refused because loading it would run code
+4     stopped before the end: training loss not finite, out of memory, or interrupted (Ctrl-C);
+      a training run keeps its last checkpoint, ``--resume`` continues it
+====  ==================================================================================
+
+A ``train`` run that fails before its first checkpoint leaves no new ``--out`` folder behind.
 """
 
 from __future__ import annotations
@@ -203,23 +220,57 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _device(name: str | None) -> str:
+    """The device to run on, checked before the model loads (``--device bogus`` names the choices)."""
     import torch
 
-    if name:
-        return name
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    return f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    if not name:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        return f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {name!r} is not a device; use cpu, cuda, cuda:1 or mps") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s); "
+                         f"use cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"--device {name}: MPS is not available on this machine; use --device cpu")
+    if device.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"--device {name}: tokenadapt runs on cpu, cuda or mps")
+    return name
 
 
-def _train(args: argparse.Namespace) -> None:
+def _load_model(path: str, device: str) -> Any:
+    """`load_depth_model`, with a broken folder named as such (exit 3) instead of a deep traceback."""
+    import pickle
+
+    from tokenadapt.models import load_depth_model
+    from tokenadapt.recipe.errors import unreadable
+
+    try:
+        return load_depth_model(path, device=device)
+    except (FileNotFoundError, ImportError):
+        raise
+    except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, ValueError, KeyError) as err:
+        raise unreadable(path, "model folder", err, "pass a folder written by save_pretrained (config.json and "
+                         "model.safetensors), or download the model again") from err
+    except Exception as err:
+        if type(err).__name__ == "SafetensorError":  # safetensors' own type: a truncated or corrupt file
+            raise unreadable(path, "model folder", err, "its model.safetensors is truncated or corrupt; "
+                             "download or save the model again") from err
+        raise
+
+
+def _train(args: argparse.Namespace) -> int:
     import torch
     import torch.distributed as dist
 
-    from tokenadapt.models import load_depth_model
     from tokenadapt.recipe import ImageFolder, TrainConfig, train_tokens
 
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    device = _device(args.device)
+    device = _device(args.device)  # before init_process_group: a bad name fails on every rank alike
     if distributed:
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
         if device.startswith("cuda"):
@@ -236,7 +287,7 @@ def _train(args: argparse.Namespace) -> None:
             data = ImageFolder(args.data, cfg.size, crop="center", strict=args.strict)
         if distributed and dist.get_rank() != 0:
             _quiet_progress_bars()
-        adapter = load_depth_model(args.model, device=device)
+        adapter = _load_model(args.model, device)
         rank = dist.get_rank() if distributed else 0
         result = train_tokens(adapter, data, args.out, cfg, resume=args.resume, progress=rank == 0)
         summary = {"steps": result.steps, "tokens": str(result.tokens_path or ""),
@@ -248,6 +299,12 @@ def _train(args: argparse.Namespace) -> None:
             from tokenadapt.recipe.files import save_json
 
             save_json(Path(args.out) / f"rank{rank}.json", summary)
+        if result.interrupted:
+            if rank == 0:
+                print(f"tokenadapt train: interrupted at step {result.steps} of {cfg.steps}; the checkpoint in "
+                      f"{args.out} is kept, rerun with --resume to continue", file=sys.stderr)
+            return EXIT_STOPPED
+        return EXIT_OK
     finally:
         if distributed:
             dist.destroy_process_group()
@@ -282,28 +339,80 @@ def _trained_digest(adapter: Any, cfg: Any) -> str:
     return digest.hexdigest()
 
 
-def _eval(args: argparse.Namespace) -> None:
+def _eval(args: argparse.Namespace) -> int:
     from tokenadapt.recipe import evaluate
+    from tokenadapt.recipe.data import DepthDataset
+    from tokenadapt.recipe.token_files import check_token_files
 
     _one_source(args)
-    data = dataset_from_args(args) if args.dataset is not None else args.data
-    report = evaluate(args.model, data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
+    device = _device(args.device)
+    data = dataset_from_args(args) if args.dataset is not None else DepthDataset(args.data)
+    check_token_files(args.tokens)  # every input checked before the model loads
+    report = evaluate(_load_model(args.model, device), data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
                       alignment=args.alignment, protocol=args.protocol,
                       angle_bins=None if args.angle_bins is None else tuple(args.angle_bins),
                       max_angle=args.max_angle, legacy=args.legacy, depth_cap=args.depth_cap,
                       min_depth=args.min_depth, max_depth=args.max_depth, baselines=tuple(args.baselines),
-                      size=args.size, batch_size=args.batch_size, device=args.device)
+                      size=args.size, batch_size=args.batch_size)
     print(report.to_markdown())
+    return EXIT_OK
 
 
-def _predict(args: argparse.Namespace) -> None:
+def _predict(args: argparse.Namespace) -> int:
     from tokenadapt.recipe import predict
+    from tokenadapt.recipe.predict import plan_outputs
+    from tokenadapt.recipe.token_files import check_token_files
 
-    written = predict(args.model, args.inputs, args.out, tokens=args.tokens, size=args.size, device=args.device)
+    device = _device(args.device)
+    plan_outputs(args.inputs, args.out)  # every input checked before the model loads
+    check_token_files(args.tokens)
+    written = predict(_load_model(args.model, device), args.inputs, args.out, tokens=args.tokens, size=args.size)
     print(f"wrote {len(written)} depth maps to {args.out}")
+    return EXIT_OK
+
+
+EXIT_OK, EXIT_BUG, EXIT_USAGE, EXIT_FILE, EXIT_STOPPED = 0, 1, 2, 3, 4
+
+
+def describe_error(err: BaseException) -> tuple[int, str]:
+    """``(exit code, one line)`` for an error that reached the command (see the module docstring).
+
+    >>> describe_error(ValueError("steps=0; expected an int >= 1"))
+    (2, 'steps=0; expected an int >= 1')
+    >>> describe_error(KeyError("x"))[0]
+    1
+    """
+    import pickle
+    import zipfile
+
+    from tokenadapt.io import TokenFileError
+    from tokenadapt.recipe.errors import UnreadableFileError, read_reason
+    from tokenadapt.recipe.run import TrainingError
+
+    text = " ".join(str(err).split()) or type(err).__name__
+    if isinstance(err, KeyboardInterrupt):
+        return EXIT_STOPPED, "interrupted"
+    if isinstance(err, MemoryError) or type(err).__name__ == "OutOfMemoryError":
+        return EXIT_STOPPED, f"out of memory ({text.split('.')[0]}); lower --batch-size or --size"
+    if isinstance(err, TrainingError):
+        return EXIT_STOPPED, text
+    if isinstance(err, FileExistsError):
+        return EXIT_USAGE, text
+    if isinstance(err, (UnreadableFileError, TokenFileError, FileNotFoundError)):
+        return EXIT_FILE, text
+    if isinstance(err, OSError):  # permission denied, disk full, a folder where a file belongs
+        where = f" {err.filename!r}" if err.filename else ""
+        return EXIT_FILE, f"cannot use{where}: {err.strerror or text}" if err.strerror else text
+    if isinstance(err, (pickle.UnpicklingError, EOFError, zipfile.BadZipFile)):
+        return EXIT_FILE, read_reason(err)
+    if isinstance(err, (ValueError, TypeError, NotImplementedError, ImportError)):
+        return EXIT_USAGE, text
+    return EXIT_BUG, (f"unexpected {type(err).__name__}: {text}. This is likely a bug in tokenadapt; rerun with "
+                      "--debug for the traceback and report it")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command; returns its exit code (argparse exits with 2 itself for a bad command line)."""
     args = build_parser().parse_args(argv)
     handlers = {"train": _train, "eval": _eval, "predict": _predict}
     if not args.release_memory:
@@ -311,13 +420,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         keep_freed_memory()  # before the first large tensor: later blocks reuse the heap (no-op off glibc)
     try:
-        handlers[args.command](args)
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError, NotImplementedError) as err:
+        return handlers[args.command](args)
+    except (Exception, KeyboardInterrupt) as err:  # the one broad catch: the boundary to the user
         if args.debug:
             raise
-        print(f"tokenadapt {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+        code, text = describe_error(err)
+        print(f"tokenadapt {args.command}: error: {text}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

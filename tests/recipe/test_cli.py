@@ -67,7 +67,7 @@ def test_errors_are_reported_without_a_traceback(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     code = main(["train", "--model", str(model_dir), "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run"),
                  "--size", "28", "--workers", "0"])
-    assert code == 2
+    assert code == 3  # a missing input (the exit codes: tokenadapt.cli's docstring)
     assert "tokenadapt train: error: no readable images" in capsys.readouterr().err
 
 

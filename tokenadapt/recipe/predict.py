@@ -19,11 +19,11 @@ from torch import nn
 
 from tokenadapt.models.base import DepthAdapter, OutputKind
 from tokenadapt.models.lookup import as_adapter
-from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image
+from tokenadapt.recipe.data import IMAGE_EXTENSIONS, load_image, require_pil
 from tokenadapt.recipe.files import save_npy, save_png
 from tokenadapt.recipe.token_files import check_token_files, with_token_file
 
-__all__ = ["colorize", "infer", "predict"]
+__all__ = ["colorize", "infer", "plan_outputs", "predict"]
 
 
 def infer(adapter: DepthAdapter, images: torch.Tensor, *, size: tuple[int, int] | None = None) -> torch.Tensor:
@@ -71,22 +71,67 @@ def colorize(prediction: np.ndarray, *, kind: OutputKind = "disparity", cmap: st
     return (rgb * 255 + 0.5).astype(np.uint8)
 
 
-def _collect(inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[tuple[Path, str]]:
-    # (file, output name relative to out_dir without extension)
+def plan_outputs(
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], out_dir: str | os.PathLike[str]
+) -> list[tuple[Path, str]]:
+    """Each input image with its output name under ``out_dir`` (no extension); checks before any work.
+
+    The input tree is mirrored: names are paths relative to the inputs' common folder (a folder
+    given alone is that folder itself, a file's is its parent), so ``a/x.png`` and ``b/x.png``
+    become ``a/x`` and ``b/x``. An image reached twice (a folder and a file in it) is predicted once.
+
+    Raises:
+        FileNotFoundError: an input is neither an image file nor a folder, or a folder holds no images.
+        FileExistsError: ``out_dir`` is a file.
+        ValueError: two inputs would write one output (``x.png`` and ``x.jpg`` side by side), or an
+            output would overwrite an input.
+
+    >>> import tempfile, pathlib
+    >>> root = pathlib.Path(tempfile.mkdtemp())
+    >>> for d in "ab": (root / d).mkdir(); (root / d / "x.png").touch()
+    >>> [name for _, name in plan_outputs([root / "a" / "x.png", root / "b" / "x.png"], root / "out")]
+    ['a/x', 'b/x']
+    """
     items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
-    found: list[tuple[Path, str]] = []
+    if not items:
+        raise ValueError("no inputs; pass image files or folders")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"out_dir {str(out)!r} is a file; give a folder for the depth maps")
+    found: list[Path] = []
+    anchors: list[Path] = []
     for item in items:
-        path = Path(item)
+        path = Path(os.path.abspath(item))  # absolute, symlinks kept: names follow what the user typed
         if path.is_dir():
             files = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
             if not files:
-                raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {str(path)!r}")
-            found += [(f, f.relative_to(path).with_suffix("").as_posix()) for f in files]
+                raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {str(item)!r}")
+            found += files
+            anchors.append(path)
         elif path.is_file():
-            found.append((path, path.stem))
+            found.append(path)
+            anchors.append(path.parent)
         else:
-            raise FileNotFoundError(f"input {str(path)!r} is neither an image file nor a folder")
-    return found
+            raise FileNotFoundError(f"input {str(item)!r} is neither an image file nor a folder")
+    base = Path(os.path.commonpath(anchors))
+    planned: list[tuple[Path, str]] = []
+    seen: dict[Path, Path] = {}  # resolved input -> the path it was first found as
+    owners: dict[str, Path] = {}  # output name -> its input
+    for file in found:
+        if file.resolve() in seen:
+            continue
+        seen[file.resolve()] = file
+        name = file.relative_to(base).with_suffix("").as_posix()
+        if name in owners:
+            raise ValueError(f"inputs {str(owners[name])!r} and {str(file)!r} would both write {name}.npy/.png "
+                             f"under {str(out)!r}; rename one, or predict them into different --out folders")
+        owners[name] = file
+        planned.append((file, name))
+    for file, name in planned:
+        for suffix in (".npy", ".png"):
+            if (out / f"{name}{suffix}").resolve() in seen:
+                raise ValueError(f"out_dir {str(out)!r} would overwrite input {name}{suffix}; choose another out_dir")
+    return planned
 
 
 def predict(
@@ -103,8 +148,8 @@ def predict(
 
     Args:
         model: an adapter, a depth model, or a local Hugging Face checkpoint directory.
-        inputs: an image, a folder (searched recursively; sub-folders are kept in the output
-            names), or a list of either.
+        inputs: an image, a folder (searched recursively), or a list of either; the outputs
+            mirror the inputs' tree (see `plan_outputs`): two inputs never share an output.
         out_dir: where the outputs go; created if needed.
         tokens: a token file to load for the run (removed afterwards); ``None`` runs the model
             as it is (the base model, or with the tokens it already carries).
@@ -115,16 +160,17 @@ def predict(
     Returns:
         One record per image: ``{"image", "npy", "png": Path, "shape": (H, W), "kind": str}``.
         The ``.npy`` holds the native prediction ``(H, W)`` float32 at the image's resolution.
+
+    Raises:
+        FileNotFoundError: an input or the token file is missing.
+        ValueError: an input is not a readable image, or two inputs would share an output (see
+            `plan_outputs`); nothing is written then.
     """
-    adapter = as_adapter(model)
+    files = plan_outputs(inputs, out_dir)  # inputs first: a path model loads only once they are fine
     token_file = check_token_files(tokens)
-    files = _collect(inputs)
+    _check_headers(files)
+    adapter = as_adapter(model)
     out = Path(out_dir)
-    sources = {f.resolve() for f, _ in files}
-    for _, name in files:
-        for suffix in (".npy", ".png"):
-            if (out / f"{name}{suffix}").resolve() in sources:
-                raise ValueError(f"out_dir {str(out)!r} would overwrite input {name}{suffix}; choose another out_dir")
     if device is not None:
         adapter.model.to(device)
     records = []
@@ -132,10 +178,21 @@ def predict(
         for file, name in files:
             try:
                 image = load_image(file)
-            except Exception as err:
+            except (OSError, ValueError, SyntaxError) as err:  # PIL's errors for a file it cannot decode
                 raise ValueError(f"cannot read image {file}: {err}") from err
             pred = infer(adapter, image[None], size=size)[0].float().cpu().numpy()  # (H, W)
             npy = save_npy(out / f"{name}.npy", pred.astype(np.float32))
             png = save_png(out / f"{name}.png", colorize(pred, kind=adapter.output_kind, cmap=cmap))
             records.append({"image": file, "npy": npy, "png": png, "shape": pred.shape, "kind": adapter.output_kind})
     return records
+
+
+def _check_headers(files: list[tuple[Path, str]]) -> None:
+    """Every input opens as an image (header only: cheap), so a bad one fails before anything is written."""
+    image_module = require_pil()
+    for file, _ in files:
+        try:
+            with image_module.open(file) as image:
+                image.verify()
+        except Exception as err:  # PIL raises many types for broken files; this call only reads one
+            raise ValueError(f"cannot read image {str(file)!r}: {err}; fix or remove it") from None

@@ -9,21 +9,27 @@ checkpoint.
 from __future__ import annotations
 
 import json
+import pickle
+import shutil
 import signal
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import torch.distributed as dist
 from torch import nn
 from torch.utils.data import Dataset
 
+from tokenadapt.config import normalize_layers
 from tokenadapt.models.base import DepthAdapter
 from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe.artifacts import main_thread, plot_losses, progress_bar, save_result
 from tokenadapt.recipe.config import TrainConfig
+from tokenadapt.recipe.errors import unreadable
 from tokenadapt.recipe.files import save_json
 from tokenadapt.recipe.run import TrainingError, TrainingRun
+from tokenadapt.tokens import get_calibration_tokens
 
 __all__ = ["TrainConfig", "TrainResult", "TrainingError", "TrainingRun", "train_tokens"]
 
@@ -64,26 +70,107 @@ def train_tokens(
     Returns:
         A `TrainResult`; the tokens land in ``out_dir/tokens.safetensors`` (or the fine-tuned
         weights in ``out_dir/model.safetensors``).
+
+    Raises:
+        FileExistsError: ``out_dir`` is a file, or holds a checkpoint and ``resume`` is False.
+        FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
+        ValueError: options the model or the data cannot take (size, layers, batch size), or a
+            resume that does not fit the checkpoint (fewer ``steps`` than done, other options).
+        UnreadableFileError: the checkpoint is truncated, corrupt or not a tokenadapt checkpoint.
+
+    A run that fails before its first checkpoint removes the ``out_dir`` it created (a folder that
+    existed before is left as it was) and takes off the token set it added to the model.
     """
     cfg = replace(config or TrainConfig(), **overrides)
     adapter = as_adapter(model)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    run = TrainingRun(adapter, data, cfg, out)
+    _check_start(adapter, data, cfg, out, resume)  # validate, then act: nothing created or attached yet
+    created = _first_missing(out)
+    before = _attach_state(adapter.model)
+    run, start = None, None
     try:
-        return _train(run, data, cfg, out, resume, progress)
+        run = TrainingRun(adapter, data, cfg, out)
+        out.mkdir(parents=True, exist_ok=True)
+        if resume:
+            _resume(run, cfg, out)
+        start = run.step
+        return _train(run, data, cfg, out, progress)
+    except BaseException:
+        if run is None or start is None or run.step == start:  # failed before a step was taken
+            _restore_attach(adapter.model, before)
+        if created is not None and not (out / "checkpoint.pt").exists():
+            shutil.rmtree(created, ignore_errors=True)  # only what this call made
+        raise
     finally:
-        run.close()
+        if run is not None:
+            run.close()
 
 
-def _train(run: TrainingRun, data: Dataset, cfg: TrainConfig, out: Path, resume: bool, progress: bool) -> TrainResult:
-    if resume:
-        if not run.checkpoint_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {run.checkpoint_path}; start without --resume")
+def _check_start(adapter: DepthAdapter, data: Dataset, cfg: TrainConfig, out: Path, resume: bool) -> None:
+    """Everything that would stop the run before its first step, checked before anything is made."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"out_dir {str(out)!r} is a file; give a folder (a new one, or a previous run's "
+                              "with --resume)")
+    checkpoint = out / "checkpoint.pt"
+    if resume and not checkpoint.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}; start without --resume")
+    if not resume and checkpoint.exists():
+        raise FileExistsError(f"{checkpoint} exists; pass resume=True (--resume) to continue it or use a new out_dir")
+    adapter.check_size(*cfg.size)
+    if cfg.method == "tokens":
+        normalize_layers(cfg.layers, len(adapter.blocks))
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    count = len(data)  # type: ignore[arg-type]
+    if count // world < cfg.batch_size:
+        raise ValueError(
+            f"{count} training images for {world} process(es) at batch_size={cfg.batch_size}: each process needs "
+            "at least one full batch; add images or lower batch_size (--batch-size)"
+        )
+
+
+def _first_missing(out: Path) -> Path | None:
+    """The outermost folder of ``out``'s path that does not exist yet (what ``mkdir(parents=True)`` creates)."""
+    missing = None
+    for folder in (out, *out.parents):
+        if folder.exists():
+            break
+        missing = folder
+    return missing
+
+
+def _attach_state(model: nn.Module) -> tuple[list[str] | None, dict[int, bool]]:
+    tokens = get_calibration_tokens(model)
+    return (None if tokens is None else list(tokens.names)), {id(p): p.requires_grad for p in model.parameters()}
+
+
+def _restore_attach(model: nn.Module, before: tuple[list[str] | None, dict[int, bool]]) -> None:
+    """Take off what a run that never stepped attached: its token set (or the whole manager) and the freeze."""
+    names, flags = before
+    tokens = get_calibration_tokens(model)
+    if tokens is not None and names is None:
+        tokens.remove()
+    elif tokens is not None:
+        for name in [n for n in tokens.names if n not in names]:
+            tokens.delete_set(name)
+    for param in model.parameters():
+        if id(param) in flags:
+            param.requires_grad_(flags[id(param)])
+
+
+def _resume(run: TrainingRun, cfg: TrainConfig, out: Path) -> None:
+    try:
         run.load_checkpoint()
-    elif run.checkpoint_path.exists():
-        raise FileExistsError(f"{run.checkpoint_path} exists; pass resume=True to continue it or use a new out_dir")
+    except (RuntimeError, EOFError, OSError, KeyError, pickle.UnpicklingError) as err:
+        raise unreadable(run.checkpoint_path, "checkpoint", err, "restore a good copy, or delete it (and "
+                         "tokens.safetensors) to start the run over without --resume") from err
+    if run.step > cfg.steps:
+        raise ValueError(
+            f"--resume --steps {cfg.steps}: the run in {str(out)!r} already did {run.step} steps; --steps is the "
+            f"total, so pass --steps {run.step + 1} or more to train further (its tokens are in {out}/tokens.safetensors)"
+        )
 
+
+def _train(run: TrainingRun, data: Dataset, cfg: TrainConfig, out: Path, progress: bool) -> TrainResult:
     stop = {"now": False}
     previous_handler = None
     if main_thread():
