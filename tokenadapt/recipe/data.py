@@ -47,6 +47,7 @@ import json
 import math
 import os
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -55,6 +56,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
+
+from tokenadapt.recipe.errors import UnreadableFileError, unreadable
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -66,6 +69,7 @@ __all__ = [
     "camera_to_dict",
     "load_depth",
     "load_image",
+    "read_dataset_meta",
     "resize_crop",
 ]
 
@@ -90,28 +94,43 @@ def load_image(path: str | os.PathLike[str]) -> torch.Tensor:
     return torch.from_numpy(array).permute(2, 0, 1).contiguous()
 
 
+def _read_depth(path: Path, suffix: str, png_depth_scale: float) -> np.ndarray:
+    if suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as archive:
+            names = list(archive.keys())
+            if "depth" in names:
+                return archive["depth"]
+            if len(names) == 1:
+                return archive[names[0]]
+            raise UnreadableFileError(f"{path} holds arrays {names}; expected one named 'depth' or a single array")
+    raw = np.asarray(require_pil().open(path))
+    if raw.dtype not in (np.uint16, np.int32, np.uint8):
+        raise UnreadableFileError(f"{path} is a {raw.dtype} PNG; expected 16-bit integer depth")
+    return raw.astype(np.float32) / float(png_depth_scale)
+
+
 def load_depth(path: str | os.PathLike[str], *, png_depth_scale: float = 1000.0) -> np.ndarray:
     """Read ground-truth depth ``(H, W)`` float32 in metres from ``.npy``, ``.npz`` or 16-bit ``.png``."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".npy":
-        depth = np.load(path)
-    elif suffix == ".npz":
-        with np.load(path) as archive:
-            names = list(archive.keys())
-            if "depth" in names:
-                depth = archive["depth"]
-            elif len(names) == 1:
-                depth = archive[names[0]]
-            else:
-                raise ValueError(f"{path} holds arrays {names}; expected one named 'depth' or a single array")
-    elif suffix == ".png":
-        raw = np.asarray(require_pil().open(path))
-        if raw.dtype not in (np.uint16, np.int32, np.uint8):
-            raise ValueError(f"{path} is a {raw.dtype} PNG; expected 16-bit integer depth")
-        depth = raw.astype(np.float32) / float(png_depth_scale)
-    else:
+    if suffix not in DEPTH_EXTENSIONS:
         raise ValueError(f"{path}: depth files must end in {DEPTH_EXTENSIONS}")
+    try:
+        depth = _read_depth(path, suffix, png_depth_scale)
+    except (FileNotFoundError, UnreadableFileError):
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:  # numpy's and PIL's errors for a bad file
+        if "allow_pickle" in str(err):  # an object array: reading it would unpickle
+            raise UnreadableFileError(
+                f"depth file {str(path)!r} holds Python objects (a pickled object array), not numbers; it is not "
+                "unpickled (loading never runs code). Save the depth as numbers: np.save(path, depth.astype('float32'))"
+            ) from None
+        raise unreadable(path, "depth file", err, "write it again with np.save / np.savez or as a 16-bit PNG") from err
+    if not np.issubdtype(depth.dtype, np.number) or np.issubdtype(depth.dtype, np.complexfloating):
+        raise UnreadableFileError(f"depth file {str(path)!r} holds {depth.dtype} values; expected real numbers "
+                                  "(metres), e.g. float32")
     depth = np.asarray(depth, dtype=np.float32).squeeze()
     if depth.ndim != 2:
         raise ValueError(f"{path} holds depth of shape {depth.shape}; expected (H, W)")
@@ -147,6 +166,25 @@ class DatasetMeta:
         return cls(**data)
 
 
+def read_dataset_meta(path: str | os.PathLike[str]) -> DatasetMeta:
+    """An evaluation folder's ``dataset.json``; every error names the file."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except UnicodeDecodeError as err:
+        raise unreadable(path, "dataset.json", err, "it must be UTF-8 JSON text") from None
+    except json.JSONDecodeError as err:
+        raise UnreadableFileError(
+            f"{str(path)!r} is not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}); fix it or remove "
+            "it (every key is optional; see tokenadapt.recipe.data)") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{str(path)!r} holds a JSON {type(data).__name__}; expected an object like "
+                         '{"depth_kind": "zdepth"} (see tokenadapt.recipe.data)')
+    try:
+        return DatasetMeta.from_dict(data)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{str(path)!r}: {err}") from None
+
+
 def list_files(root: Path, extensions: tuple[str, ...]) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in extensions)
 
@@ -170,7 +208,7 @@ class DepthDataset(Dataset):
                 "optionally masks/ and dataset.json (see tokenadapt.recipe.data)"
             )
         meta_file = self.root / "dataset.json"
-        self.meta = DatasetMeta.from_dict(json.loads(meta_file.read_text())) if meta_file.is_file() else DatasetMeta()
+        self.meta = read_dataset_meta(meta_file) if meta_file.is_file() else DatasetMeta()
         self.images = list_files(images_dir, IMAGE_EXTENSIONS)
         if not self.images:
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) under {images_dir}")
@@ -196,7 +234,10 @@ class DepthDataset(Dataset):
         return len(self.images)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        image = load_image(self.images[index])
+        try:
+            image = load_image(self.images[index])
+        except (OSError, ValueError, SyntaxError, EOFError) as err:  # PIL's errors for a file it cannot decode
+            raise unreadable(self.images[index], "image", err, "fix or remove it (with its depth file)") from err
         depth = load_depth(self.depths[index], png_depth_scale=self.meta.png_depth_scale)
         if depth.shape != tuple(image.shape[1:]):
             raise ValueError(

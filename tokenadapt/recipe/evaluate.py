@@ -13,6 +13,7 @@ figure per sample under ``figures/``.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -138,13 +139,26 @@ def evaluate_adapter(
                 if len(kept) < keep:
                     kept[stem] = {"image": images[i].cpu(), "gt": result.gt[i].cpu(), "valid": result.valid[i].cpu(),
                                   "pred": result.depth[i].cpu()}
-    if rows and not any(r["valid_pixels"] > 0 for r in rows):
-        raise ValueError(
-            f"no pixel of the {len(rows)} image(s) can be scored ({sum(r['undefined_pixels'] for r in rows)} where "
-            f"the compared depth is undefined); check the ground truth (0 / negative = no measurement), the masks, "
-            f"min_depth={opts.min_depth} and max_depth / depth_cap, or compare depth='raydist' past 90 degrees"
-        )
+    _check_scored(rows, dataset, opts)
     return rows, kept
+
+
+def _check_scored(rows: list[dict[str, Any]], dataset: Dataset, opts: ScoreOptions) -> None:
+    """Refuse a set with no pixel to score (a table of NaN is no result); name the images that have none."""
+    empty = [r["stem"] for r in rows if not r["valid_pixels"] > 0]
+    if not empty:
+        return
+    where = getattr(dataset, "root", None)
+    named = f"{type(dataset).__name__} {str(where)!r}" if where is not None else type(dataset).__name__
+    if len(empty) == len(rows):
+        raise ValueError(
+            f"no pixel of the {len(rows)} image(s) of {named} can be scored (e.g. {', '.join(empty[:3])}; "
+            f"{sum(r['undefined_pixels'] for r in rows)} where the compared depth is undefined); check the ground "
+            f"truth (0 / negative / NaN = no measurement), the masks, min_depth={opts.min_depth} and max_depth / "
+            f"depth_cap, or compare depth='raydist' past 90 degrees"
+        )
+    warnings.warn(f"{len(empty)} of {len(rows)} image(s) of {named} have no pixel that can be scored (e.g. "
+                  f"{', '.join(empty[:3])}); they are left out of the means", stacklevel=3)
 
 
 def _summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -220,12 +234,14 @@ def evaluate(
     Returns:
         The :class:`EvalReport`.
     """
-    adapter = as_adapter(model)
     files = check_token_files(tokens)
     unknown = sorted(set(baselines) - set(BASELINES))
     if unknown:
         raise ValueError(f"baselines={unknown!r} are unknown; expected some of {BASELINES}")
+    if out_dir is not None and Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise FileExistsError(f"out_dir {str(out_dir)!r} is a file; give a folder for metrics.json and the figures")
     dataset = DepthDataset(data) if isinstance(data, (str, os.PathLike)) else data
+    adapter = as_adapter(model)  # a path model loads once the inputs are known to be fine
     meta = getattr(dataset, "meta", None) or DatasetMeta()
     if "rectify" in baselines and meta.camera is None:
         raise ValueError("the rectify baseline needs the dataset's camera; add \"camera\" to dataset.json")
