@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 
 __all__ = ["UnreadableFileError", "read_reason", "unreadable"]
 
@@ -28,15 +29,16 @@ def read_reason(err: BaseException) -> str:
     text = " ".join(str(err).split())
     if isinstance(err, pickle.UnpicklingError):
         # torch's message suggests weights_only=False: that would run the file's code, so it is not passed on.
-        marker = "Unsupported global: GLOBAL "
-        if marker in text:
-            name = text.split(marker, 1)[1].split()[0]
-            return f"it is a pickle that asks to call {name}; refused, loading never executes code"
+        called = re.search(r"GLOBAL (\S+)", text)  # torch names the callable the pickle asks for
+        if called:
+            return f"it is a pickle that asks to call {called.group(1)}; refused, loading never executes code"
         return "it is not a tensor-only PyTorch file (corrupt, truncated, or a pickle of other objects); refused"
     if isinstance(err, EOFError):
         return "the file ends early (empty or truncated)"
     if "PytorchStreamReader" in text or "zip archive" in text:
         return "not a complete PyTorch zip file (truncated or corrupt)"
+    if isinstance(err, OSError) and not err.strerror:  # a library's own message (transformers: "not a valid JSON file")
+        return text
     if isinstance(err, PermissionError):
         return "permission denied"
     if isinstance(err, OSError) and err.strerror:  # an errno from a read that ran past the data
