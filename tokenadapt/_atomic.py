@@ -5,7 +5,8 @@ new file gets the mode an ordinary ``open()`` would give it (``0o666`` less the 
 mode of the file it replaces: the temporary file's private ``0o600`` never leaks.
 
 A process killed mid-write (``kill -9``, power loss) cannot clean up: its temporary file
-``.<name>.<host>.<pid>.<random>.tmp`` stays. The next write to the same target removes such
+``.<name>.<host>.<pid>.<random>.tmp`` stays (``<host>``: the host name, characters other than letters,
+digits and ``-`` written as ``-``, at most 32). The next write to the same target removes such
 siblings whose writer is gone (same host, no live process with that pid), and any sibling older
 than a day (from another host, or an older version's ``.<name>.<random>.tmp``). A live writer's
 file, even another process's, is never touched.

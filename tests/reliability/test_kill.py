@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -17,7 +19,7 @@ import torch
 from recipe_helpers import tiny_depth_anything, write_dataset
 
 import tokenadapt as ta
-from tokenadapt._atomic import atomic_write
+from tokenadapt.recipe.files import atomic_write
 from tokenadapt.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -70,7 +72,7 @@ def test_a_run_killed_mid_run_resumes_to_the_uninterrupted_tokens(tmp_path):
 
 SLOW_WRITE = """
 import sys, time
-from tokenadapt._atomic import atomic_write
+from tokenadapt.recipe.files import atomic_write
 from tokenadapt.cli import main
 
 def write(file):
@@ -88,7 +90,6 @@ STALLED_TOKEN_SAVE = """
 import os, sys, time
 import torch
 import tokenadapt as ta
-import tokenadapt._atomic as atomic
 
 blocks = torch.nn.ModuleList(torch.nn.TransformerEncoderLayer(16, 2, 32, batch_first=True) for _ in range(2))
 model = torch.nn.Sequential(*blocks)
@@ -100,7 +101,7 @@ def stall(fd):  # the data is written, the rename not yet done: the window a kil
     print("writing", flush=True)
     time.sleep(600)
 
-atomic.os.fsync = stall
+os.fsync = stall  # atomic_write calls os.fsync just before the rename
 tokens.save(sys.argv[1])
 """
 
@@ -140,7 +141,10 @@ def test_a_failing_write_leaves_the_old_file_and_no_temp_file(tmp_path, monkeypa
     with pytest.raises(OSError, match="No space left"):
         atomic_write(target, half_then_fail)
     assert target.read_text() == "old" and _stray(tmp_path) == []
-    monkeypatch.setattr("tokenadapt._atomic.os.fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "EIO")))
+    def broken_disk(fd):
+        raise OSError(errno.EIO, "EIO")
+
+    monkeypatch.setattr(os, "fsync", broken_disk)
     with pytest.raises(OSError, match="EIO"):
         atomic_write(target, lambda f: f.write(b"new"))
     assert target.read_text() == "old" and _stray(tmp_path) == []
@@ -151,10 +155,9 @@ def test_a_failing_write_leaves_the_old_file_and_no_temp_file(tmp_path, monkeypa
 
 def test_a_live_writers_temp_file_is_never_swept(tmp_path):
     target = tmp_path / "a.bin"
-    from tokenadapt._atomic import _HOST
-
-    live = tmp_path / f".a.bin.{_HOST}.{os.getppid()}.abc123.tmp"  # the parent process: alive
-    dead = tmp_path / f".a.bin.{_HOST}.999999999.abc123.tmp"
+    host = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:32]  # the host as atomic_write's docstring writes it
+    live = tmp_path / f".a.bin.{host}.{os.getppid()}.abc123.tmp"  # the parent process: alive
+    dead = tmp_path / f".a.bin.{host}.999999999.abc123.tmp"
     old = tmp_path / ".a.bin.abc123.tmp"  # an older version's name, from who knows where
     for path in (live, dead, old):
         path.write_bytes(b"partial")
