@@ -19,8 +19,8 @@ import torch
 from recipe_helpers import tiny_depth_anything, write_dataset
 
 import tokenadapt as ta
-from tokenadapt.recipe.files import atomic_write
 from tokenadapt.cli import main
+from tokenadapt.recipe.files import atomic_write
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": str(ROOT)}

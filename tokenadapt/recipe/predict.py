@@ -127,7 +127,7 @@ def plan_outputs(
                              f"under {str(out)!r}; rename one, or predict them into different --out folders")
         owners[name] = file
         planned.append((file, name))
-    for file, name in planned:
+    for _, name in planned:
         for suffix in (".npy", ".png"):
             if (out / f"{name}{suffix}").resolve() in seen:
                 raise ValueError(f"out_dir {str(out)!r} would overwrite input {name}{suffix}; choose another out_dir")
