@@ -86,6 +86,11 @@ def test_an_in_memory_dataset_by_length_and_first_items():
     assert describe_difference(saved, data_fingerprint(Items(changed))) == ["the data's first 4 item(s) differ"]
     assert describe_difference(saved, data_fingerprint(Items(values[:5]))) == ["the data had 6 items and has 5"]
 
+    class Wrapped(Items):  # another class around the same items: the same data
+        pass
+
+    assert describe_difference(saved, data_fingerprint(Wrapped(values))) == []
+
 
 def test_a_subset_is_its_own_data(tmp_path):
     folder = ImageFolder(_folder(tmp_path), 28)

@@ -120,7 +120,7 @@ def _hash_value(digest: Any, value: Any) -> None:
 def _hash_tensor(digest: Any, tensor: torch.Tensor) -> None:
     flat = tensor.detach().cpu().contiguous()
     digest.update(f"{flat.dtype}{tuple(flat.shape)}".encode())
-    digest.update(flat.reshape(-1).view(torch.uint8).numpy().tobytes() if flat.numel() else b"")
+    digest.update(flat.reshape(-1).view(torch.uint8).numpy() if flat.numel() else b"")  # the buffer, no copy
 
 
 def model_fingerprint(model: nn.Module) -> dict[str, Any]:
@@ -179,9 +179,7 @@ def _data_difference(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
         return _file_difference(saved["files"], now["files"])
     if saved["kind"] == "own":
         return [] if saved == now else [f"the data's own fingerprint ({saved['type']}) changed"]
-    found = []
-    if saved["type"] != now["type"]:
-        found.append(f"the data was a {saved['type']} and is now a {now['type']}")
+    found = []  # the class is recorded, not compared: a wrapper around the same items is the same data
     if saved["count"] != now["count"]:
         found.append(f"the data had {saved['count']} items and has {now['count']}")
     if saved["sha256"] != now["sha256"]:
