@@ -151,3 +151,26 @@ def test_a_training_stop_exits_4(world, capsys, monkeypatch):
     assert code == 4
     assert "loss is nan at step 1" in one_error_line(capsys.readouterr().err, "train")
     assert snapshot(root) == before  # stopped before the first checkpoint: the new folder is gone again
+
+
+def test_ctrl_c_exits_4_and_keeps_a_resumable_checkpoint(world, capsys, monkeypatch):
+    import os
+    import signal
+
+    from tokenadapt.recipe.run import TrainingRun
+
+    root, paths = world
+    step = TrainingRun.train_step
+
+    def interrupted(self, batch):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C during the first step: the run stops after it
+        return step(self, batch)
+
+    monkeypatch.setattr(TrainingRun, "train_step", interrupted)
+    out = root / "interrupted"
+    argv = ["train", "--model", paths["model"], "--data", f"{paths['data']}/images", "--out", str(out), *TRAIN]
+    assert main(argv) == 4
+    assert capsys.readouterr().err.rstrip().endswith(
+        f"tokenadapt train: interrupted at step 1 of 2; the checkpoint in {out} is kept, rerun with --resume to continue")
+    monkeypatch.undo()
+    assert main([*argv, "--resume"]) == 0
