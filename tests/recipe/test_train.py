@@ -137,14 +137,21 @@ def test_resume_refuses_other_options_and_existing_runs(tmp_path):
         train_tokens(tiny_depth_model(), data, tmp_path / "new", _cfg(), resume=True, progress=False)
 
 
+class _SameRun(_ImagesOnly):
+    """Declares itself the same data whatever it holds (a dataset may supply its own fingerprint)."""
+
+    def fingerprint(self):
+        return {"kind": "test", "id": "same images"}
+
+
 def test_nan_loss_stops_and_keeps_last_checkpoint(tmp_path):
-    data = _ImagesOnly(TensorDataset(_images(4)))
+    data = _SameRun(TensorDataset(_images(4)))
     train_tokens(tiny_depth_model(), data, tmp_path, _cfg(steps=3), progress=False)
     before = (tmp_path / "checkpoint.pt").read_bytes()
     images = _images(4)
-    images[0, 0, 0, 0] = float("nan")
+    images[0, 0, 0, 0] = float("nan")  # the data went bad between the runs
     with pytest.raises(TrainingError, match="loss is nan at step 4"):
-        train_tokens(tiny_depth_model(), _ImagesOnly(TensorDataset(images)), tmp_path, _cfg(steps=5), resume=True, progress=False)
+        train_tokens(tiny_depth_model(), _SameRun(TensorDataset(images)), tmp_path, _cfg(steps=5), resume=True, progress=False)
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
 
 

@@ -42,6 +42,7 @@ from tokenadapt.models.base import DepthAdapter
 from tokenadapt.recipe.align import fit_scale_shift
 from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.fingerprint import describe_difference, run_fingerprint
 from tokenadapt.recipe.lean import lean_frozen_convs, restore_convs
 from tokenadapt.recipe.loss import masked_loss
 from tokenadapt.recipe.teacher_cache import TeacherCache
@@ -82,6 +83,8 @@ class TrainingRun:
         # cos of each source pixel's angle from the axis: z = r cos(angle), so 1/r = cos(angle) / z.
         self.source_cos = pixel_rays(self.source_cpu)[0][..., 2].to(adapter.device, torch.float32)  # (H, W)
         self.model = adapter.model
+        # What the run starts from, taken before tokens or training touch the model; resume compares it.
+        self.fingerprint = run_fingerprint(adapter.model, data)
         if cfg.method == "tokens":
             tokens = get_calibration_tokens(self.model)
             if tokens is None or cfg.set_name not in tokens.names:
@@ -276,6 +279,7 @@ class TrainingRun:
             "optimizer": self.optimizer.state_dict(),
             "history": json.dumps(self.history),
             "world": self.world,
+            "fingerprint": json.dumps(self.fingerprint),
         }
 
     def save_checkpoint(self) -> None:
@@ -285,6 +289,14 @@ class TrainingRun:
     def load_checkpoint(self) -> None:
         # weights_only=True: tensors and plain containers only, never code.
         state = torch.load(self.checkpoint_path, map_location="cpu", weights_only=True)
+        saved_print = json.loads(state.get("fingerprint", "null"))  # null: written before fingerprints
+        differences = describe_difference(saved_print, self.fingerprint) if saved_print else []
+        if differences:
+            raise ValueError(f"--resume: {self.checkpoint_path} was written by another run: {'; '.join(differences)}; "
+                             "resume with the data and model it started with, or start a new --out")
+        if state["step"] > self.cfg.steps:
+            raise ValueError(f"--resume --steps {self.cfg.steps}: the run in '{self.out_dir}' already did {state['step']} "
+                             f"steps; --steps is the total, so pass --steps {state['step'] + 1} or more")
         saved = TrainConfig.from_dict(json.loads(state["config"]))
         if replace(saved, steps=self.cfg.steps, num_workers=self.cfg.num_workers) != self.cfg:
             diff = {k: (v, getattr(self.cfg, k)) for k, v in saved.to_dict().items() if getattr(self.cfg, k) != v}
