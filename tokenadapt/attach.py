@@ -17,7 +17,8 @@ from torch import nn
 
 from .backends.registry import BlockSpec, explicit_spec, resolve_blocks
 from .config import DEFAULT_M, Init, Mode, TokenSetConfig
-from .io import read_token_file
+from .decoder import DecoderAdapters, DecoderConfig, DecoderKind
+from .io import DECODER_PREFIX, read_token_file
 from .patch import patch_block, patched_forward
 from .tokens import ATTR, CalibrationTokens, get_calibration_tokens, initial_values
 
@@ -68,6 +69,11 @@ def add_calibration_tokens(
     init_std: float = 0.02,
     freeze_base: bool = True,
     generator: torch.Generator | None = None,
+    decoder: Sequence[nn.Module] | None = None,
+    decoder_kind: DecoderKind | None = None,
+    decoder_rank: int = 4,
+    decoder_channels: Sequence[int] | None = None,
+    with_tokens: bool = True,
 ) -> CalibrationTokens:
     """Add a set of M learnable tokens to the selected transformer blocks of `model`.
 
@@ -89,6 +95,12 @@ def add_calibration_tokens(
         freeze_base: set ``requires_grad=False`` on the model's own parameters
             (restored by `CalibrationTokens.remove`).
         generator: random generator for a reproducible init.
+        decoder: the decoder's stages in order (``adapter.decoder_stages()``), for a decoder adapter.
+        decoder_kind: ``affine`` or ``lora`` to give the set a decoder adapter (`tokenadapt.decoder`);
+            None: tokens only.
+        decoder_rank: LoRA rank for ``decoder_kind="lora"``.
+        decoder_channels: output channels per stage, when they cannot be read off the stages.
+        with_tokens: False gives the set no tokens: it is its decoder adapter alone.
 
     Returns:
         The model's `CalibrationTokens` (one per model), with the new set active.
@@ -100,10 +112,40 @@ def add_calibration_tokens(
         cfg = found.new_config(name, layers, m, mode, init, init_std)
     else:
         cfg = TokenSetConfig(name, mode, layers, m, found.dim, len(found.blocks), init, init_std)  # type: ignore[arg-type]
-    values = initial_values(cfg, generator)
+    if decoder_kind is None and (decoder is not None or not with_tokens):
+        raise ValueError("decoder= or with_tokens=False without decoder_kind: pass decoder_kind='affine' or 'lora'")
+    decoder_cfg, stages = None, None
+    if decoder_kind is not None:
+        stages, decoder_cfg = _decoder_config(found, decoder, decoder_channels, decoder_kind, decoder_rank)
+    values = initial_values(cfg, generator) if with_tokens else None
     manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
-    manager.insert_set(cfg, values)
+    if stages is not None:
+        manager.attach_decoder(stages, decoder_channels)
+    manager.insert_set(cfg, values, decoder_cfg)
     return manager
+
+
+def _decoder_config(
+    found: CalibrationTokens | BlockSpec, decoder: Sequence[nn.Module] | None, channels: Sequence[int] | None,
+    kind: str, rank: int,
+) -> tuple[Sequence[nn.Module], DecoderConfig]:
+    """The stages and the validated `DecoderConfig` of a new decoder adapter; changes nothing."""
+    existing = found.decoder if isinstance(found, CalibrationTokens) else None
+    if decoder is None:
+        if existing is None:
+            raise ValueError(f"decoder_kind={kind!r} needs decoder= (the decoder's stages, e.g. adapter.decoder_stages())")
+        decoder = existing.stages
+    decoder = list(decoder)
+    if existing is not None:
+        if tuple(decoder) != existing.stages:
+            raise ValueError("decoder= differs from the stages this model's decoder adapters already use; use the same")
+        return decoder, existing.new_config(kind, rank)
+    # A throwaway view of the stages: it validates them and computes the config, then is undone.
+    probe = DecoderAdapters(decoder, nn.Module(), channels)
+    try:
+        return decoder, probe.new_config(kind, rank)
+    finally:
+        probe.remove()
 
 
 def load_calibration_tokens(
@@ -115,6 +157,8 @@ def load_calibration_tokens(
     blocks: Sequence[nn.Module] | None = None,
     freeze_base: bool = True,
     expect: dict[str, Any] | None = None,
+    decoder: Sequence[nn.Module] | None = None,
+    decoder_channels: Sequence[int] | None = None,
 ) -> CalibrationTokens:
     """Attach the token sets of a file to `model` (patching it if needed).
 
@@ -132,6 +176,9 @@ def load_calibration_tokens(
         expect: optional ``{"mode": ..., "m": ..., "layers": [...]}`` that every
             loaded set must match, e.g. to refuse a ``single`` file where a
             ``layerwise`` one is wanted.
+        decoder: the decoder's stages (``adapter.decoder_stages()``), needed when a loaded set
+            carries a decoder adapter and the model has none yet.
+        decoder_channels: output channels per stage, when they cannot be read off the stages.
 
     Returns:
         The model's `CalibrationTokens`; the last loaded set is active.
@@ -171,11 +218,45 @@ def load_calibration_tokens(
                 f"this model already has a token set named {new_name!r}; load with rename={{{name!r}: 'other_name'}}"
             )
         taken.add(new_name)
-        configs.append((cfg, tensors[name]))
+        parts = {k.removeprefix(f"{DECODER_PREFIX}{name}."): v for k, v in tensors.items()
+                 if k.startswith(f"{DECODER_PREFIX}{name}.")}
+        configs.append((cfg, tensors[name] if header["has_tokens"][name] else None, header["decoders"][name], parts))
+    stages = _check_decoders(found, [c[2] for c in configs], decoder, decoder_channels, path)
     manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
-    for cfg, tensor in configs:
-        manager.insert_set(cfg, tensor)
+    if stages is not None:
+        manager.attach_decoder(stages, decoder_channels)
+    for cfg, tensor, decoder_cfg, parts in configs:
+        manager.insert_set(cfg, tensor, decoder_cfg, parts if decoder_cfg is not None else None)
     return manager
+
+
+def _check_decoders(
+    found: CalibrationTokens | BlockSpec, wanted: list[DecoderConfig | None], decoder: Sequence[nn.Module] | None,
+    channels: Sequence[int] | None, path: str | PathLike[str],
+) -> Sequence[nn.Module] | None:
+    """Check the file's decoder adapters fit the model's decoder; changes nothing. Returns the stages to attach."""
+    wanted_cfgs = [c for c in wanted if c is not None]
+    if not wanted_cfgs:
+        return None
+    existing = found.decoder if isinstance(found, CalibrationTokens) else None
+    if existing is not None:
+        if decoder is not None and tuple(decoder) != existing.stages:
+            raise ValueError("decoder= differs from the stages this model's decoder adapters already use; use the same")
+        for cfg in wanted_cfgs:
+            existing.check_fits(cfg, repr(str(path)))
+        return None
+    if decoder is None:
+        raise ValueError(
+            f"{str(path)!r} holds a decoder adapter; pass decoder= (the decoder's stages, e.g. "
+            "adapter.decoder_stages()) to load it"
+        )
+    probe = DecoderAdapters(decoder, nn.Module(), channels)
+    try:
+        for cfg in wanted_cfgs:
+            probe.check_fits(cfg, repr(str(path)))
+    finally:
+        probe.remove()
+    return decoder
 
 
 def _check_expected(cfg: TokenSetConfig, expect: dict[str, Any], path: str | PathLike[str]) -> None:

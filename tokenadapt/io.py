@@ -1,15 +1,21 @@
 """The token file: safetensors tensors ``[L, M, F]`` per set, plus self-describing JSON.
 
-Layout (format version 1):
+Layout (format version 2; version-1 files, which have no decoder adapters, still load):
 
 - one tensor per set, keyed by the set's name, shape ``(L, M, F)`` where L is the
   number of selected blocks (layerwise) or 1 (single / shared). Tokens are
   indexed by layer, never by module path: module paths change between library
-  versions, block indices do not.
+  versions, block indices do not. A set without tokens (a decoder adapter only)
+  has no such tensor.
+- a set's decoder adapter (`tokenadapt.decoder`), keyed ``decoder.<set>.<key>``:
+  ``decoder.<set>.affine`` ``(2, sum C)`` (scales, shifts), or ``decoder.<set>.lora.<i>.A``
+  ``(r, in, kh, kw)`` / ``(r, in)`` and ``.B`` for the i-th LoRA layer, layers named by stage
+  index and position inside the stage (the set's ``decoder`` header entry), never by module path.
 - safetensors metadata ``{"format": "tokenadapt.calibration_tokens",
   "tokenadapt": <JSON>}`` where the JSON holds ``format_version``,
   ``tokenadapt_version``, ``model_class``, ``family``, ``num_blocks``, ``dim``,
-  ``sets`` (each set's `TokenSetConfig` plus its ``dtype``) and ``user`` (the
+  ``sets`` (each set's `TokenSetConfig` plus its ``dtype``, ``tokens`` (false for a set
+  without tokens) and ``decoder`` (its `DecoderConfig`, or null)) and ``user`` (the
   caller's metadata).
 
 Loading parses the header with the standard library first (bounds, dtypes,
@@ -20,6 +26,7 @@ fails with `TokenFileError` and never executes code (there is no pickle here).
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 from os import PathLike
@@ -33,11 +40,24 @@ from safetensors.torch import save as st_save
 from ._atomic import atomic_write
 from ._version import __version__
 from .config import TokenSetConfig
+from .decoder import DecoderConfig
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "TokenFileError", "read_metadata", "read_token_file", "write_token_file"]
+__all__ = [
+    "DECODER_PREFIX",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "READABLE_VERSIONS",
+    "TokenFileError",
+    "decoder_shapes",
+    "read_metadata",
+    "read_token_file",
+    "write_token_file",
+]
 
 FORMAT = "tokenadapt.calibration_tokens"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+DECODER_PREFIX = "decoder."
 MAX_USER_METADATA = 2048  # bytes of JSON; keeps a file within payload + 4 KiB
 _MAX_HEADER = 1 << 20
 _DTYPES = {"F32": (torch.float32, 4), "F16": (torch.float16, 2), "BF16": (torch.bfloat16, 2), "F64": (torch.float64, 8)}
@@ -56,16 +76,18 @@ def write_token_file(
     model_class: str,
     family: str,
     metadata: dict[str, Any] | None = None,
+    decoders: dict[str, tuple[DecoderConfig, dict[str, torch.Tensor]]] | None = None,
 ) -> int:
     """Write token sets to `path` atomically (temp file in the same folder, then rename).
 
     Args:
         path: the target file, e.g. ``fisheye.safetensors``; its folder must exist.
-        tensors: ``{set name: (L, M, F) tensor}``.
-        configs: ``{set name: TokenSetConfig}``, one per tensor.
+        tensors: ``{set name: (L, M, F) tensor}``; a set without tokens has none.
+        configs: ``{set name: TokenSetConfig}``, one per set.
         model_class: ``module.QualName`` of the model the tokens belong to.
         family: the backend that found its blocks.
         metadata: the caller's JSON-serialisable metadata (at most 2 KiB).
+        decoders: ``{set name: (DecoderConfig, {key: tensor})}`` for sets with a decoder adapter.
 
     Returns:
         The file size in bytes.
@@ -75,10 +97,16 @@ def write_token_file(
         raise FileNotFoundError(f"cannot save to {str(path)!r}: folder {str(path.parent)!r} does not exist; create it first")
     if path.is_dir():
         raise IsADirectoryError(f"cannot save to {str(path)!r}: it is a folder; give a file name like fisheye.safetensors")
-    if not tensors:
+    decoders = dict(decoders or {})
+    if not configs:
         raise ValueError("there are no token sets to save; add one with add_calibration_tokens first")
+    for name in configs:
+        if name not in tensors and name not in decoders:
+            raise ValueError(f"set {name!r} has neither tokens nor a decoder adapter to save")
     user = _check_user_metadata(metadata)
     cpu = {name: t.detach().to("cpu").contiguous() for name, t in tensors.items()}
+    for name, (_, parts) in decoders.items():
+        cpu.update({f"{DECODER_PREFIX}{name}.{key}": t.detach().to("cpu").contiguous() for key, t in parts.items()})
     for name, tensor in cpu.items():
         if not torch.isfinite(tensor).all():
             raise ValueError(
@@ -93,14 +121,21 @@ def write_token_file(
         "family": family,
         "num_blocks": any_config.num_blocks,
         "dim": any_config.dim,
-        "sets": {
-            name: {**configs[name].to_dict(), "dtype": str(cpu[name].dtype).removeprefix("torch.")} for name in cpu
-        },
+        "sets": {name: _set_entry(name, configs[name], cpu, decoders) for name in configs},
         "user": user,
     }
     data = st_save(cpu, metadata={"format": FORMAT, "tokenadapt": json.dumps(header, sort_keys=True)})
     atomic_write(path, lambda handle: handle.write(data))
     return len(data)
+
+
+def _set_entry(
+    name: str, cfg: TokenSetConfig, cpu: dict[str, torch.Tensor], decoders: dict[str, tuple[DecoderConfig, Any]]
+) -> dict[str, Any]:
+    decoder = decoders.get(name)
+    dtype = cpu[name].dtype if name in cpu else next(iter(decoder[1].values())).dtype  # type: ignore[index]
+    return {**cfg.to_dict(), "dtype": str(dtype).removeprefix("torch."), "tokens": name in cpu,
+            "decoder": decoder[0].to_dict() if decoder is not None else None}
 
 
 def _check_user_metadata(metadata: dict[str, Any] | None) -> dict[str, Any]:
@@ -125,7 +160,9 @@ def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str
 
     Returns:
         ``(header, tensors)``: the ``tokenadapt`` JSON header (with ``sets``
-        turned into `TokenSetConfig` objects) and the tensors by set name.
+        turned into `TokenSetConfig` objects, plus ``has_tokens`` ``{set: bool}`` and
+        ``decoders`` ``{set: DecoderConfig | None}``) and the tensors by key (set name, or
+        ``decoder.<set>.<key>``).
 
     Raises:
         FileNotFoundError: no such file.
@@ -157,15 +194,27 @@ def read_token_file(path: str | PathLike[str]) -> tuple[dict[str, Any], dict[str
     except Exception as err:  # safetensors raises its own error types
         raise TokenFileError(f"{path}: safetensors could not read the file: {err}") from None
     header = _parse_tokenadapt_header(meta, path)
+    described: set[str] = set()
     for name, cfg in header["sets"].items():
-        tensor = tensors.get(name)
-        if tensor is None:
-            raise TokenFileError(f"{path}: set {name!r} is described but its tensor is missing")
-        if tuple(tensor.shape) != cfg.shape:
-            raise TokenFileError(f"{path}: set {name!r} has shape {tuple(tensor.shape)}; its config says {cfg.shape}")
-        if not torch.isfinite(tensor).all():
-            raise TokenFileError(f"{path}: set {name!r} contains NaN or infinite values")
-    extra = set(tensors) - set(header["sets"])
+        if header["has_tokens"][name]:
+            tensor = tensors.get(name)
+            if tensor is None:
+                raise TokenFileError(f"{path}: set {name!r} is described but its tensor is missing")
+            if tuple(tensor.shape) != cfg.shape:
+                raise TokenFileError(f"{path}: set {name!r} has shape {tuple(tensor.shape)}; its config says {cfg.shape}")
+            described.add(name)
+        decoder = header["decoders"][name]
+        if decoder is not None:
+            for key, shape in decoder_shapes(decoder).items():
+                full = f"{DECODER_PREFIX}{name}.{key}"
+                if full not in tensors or tuple(tensors[full].shape) != shape:
+                    found = tuple(tensors[full].shape) if full in tensors else "missing"
+                    raise TokenFileError(f"{path}: set {name!r} decoder tensor {key!r} is {found}; its config says {shape}")
+                described.add(full)
+    for name in described:
+        if not torch.isfinite(tensors[name]).all():
+            raise TokenFileError(f"{path}: tensor {name!r} contains NaN or infinite values")
+    extra = set(tensors) - described
     if extra:
         raise TokenFileError(f"{path}: tensors {sorted(extra)} are not described in the metadata")
     return header, tensors
@@ -191,12 +240,13 @@ def _parse_safetensors_header(raw: bytes, body: int, path: Path) -> dict[str, st
         dtype, shape, offsets = entry["dtype"], entry["shape"], entry["data_offsets"]
         if dtype not in _DTYPES:
             raise TokenFileError(f"{path}: tensor {name!r} has dtype {dtype!r}; expected one of {sorted(_DTYPES)}")
-        if not (isinstance(shape, list) and len(shape) == 3 and all(type(s) is int and 0 < s < 1 << 24 for s in shape)):
+        ndims = range(1, 5) if name.startswith(DECODER_PREFIX) else (3,)
+        if not (isinstance(shape, list) and len(shape) in ndims and all(type(s) is int and 0 < s < 1 << 24 for s in shape)):
             raise TokenFileError(f"{path}: tensor {name!r} has shape {shape!r}; expected [L, M, F] of positive ints")
         if not (isinstance(offsets, list) and len(offsets) == 2 and all(type(o) is int for o in offsets)):
             raise TokenFileError(f"{path}: tensor {name!r} has data_offsets {offsets!r}")
         start, end = offsets
-        numel = shape[0] * shape[1] * shape[2]
+        numel = math.prod(shape)
         if not 0 <= start <= end <= body or end - start != numel * _DTYPES[dtype][1]:
             raise TokenFileError(f"{path}: tensor {name!r} points outside the file's {body} data bytes (truncated?)")
         end_max = max(end_max, end)
@@ -218,20 +268,25 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
     required = {"format_version", "num_blocks", "dim", "sets", "model_class"}
     if not isinstance(header, dict) or not required <= set(header):
         raise TokenFileError(f"{path}: the tokenadapt metadata lacks {sorted(required - set(header or {}))}")
-    if header["format_version"] != FORMAT_VERSION:
+    if header["format_version"] not in READABLE_VERSIONS:
         raise TokenFileError(
             f"{path}: format_version {header['format_version']!r}; this tokenadapt {__version__} reads "
-            f"version {FORMAT_VERSION}. Upgrade tokenadapt"
+            f"versions {list(READABLE_VERSIONS)}. Upgrade tokenadapt"
         )
     sets = header["sets"]
     if not isinstance(sets, dict) or not sets:
         raise TokenFileError(f"{path}: the file describes no token sets")
-    configs = {}
+    configs, has_tokens, decoders = {}, {}, {}
     for name, raw in sets.items():
         if not isinstance(raw, dict):
             raise TokenFileError(f"{path}: set {name!r} config is not a JSON object")
         raw = dict(raw)
         raw.pop("dtype", None)
+        has_tokens[name] = raw.pop("tokens", True)
+        decoders[name] = _parse_decoder(raw.pop("decoder", None), name, path)
+        if has_tokens[name] is not True and (has_tokens[name] is not False or decoders[name] is None):
+            raise TokenFileError(f"{path}: set {name!r} has tokens={has_tokens[name]!r} (a set without tokens "
+                                 "needs a decoder adapter)")
         try:
             cfg = TokenSetConfig.from_dict(raw)
         except (TypeError, ValueError) as err:
@@ -239,7 +294,33 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
         if cfg.name != name or cfg.dim != header["dim"] or cfg.num_blocks != header["num_blocks"]:
             raise TokenFileError(f"{path}: set {name!r} config disagrees with the file header")
         configs[name] = cfg
-    return {**header, "sets": configs}
+    return {**header, "sets": configs, "has_tokens": has_tokens, "decoders": decoders}
+
+
+def _parse_decoder(raw: object, name: str, path: Path) -> DecoderConfig | None:
+    if raw is None:
+        return None
+    try:
+        return DecoderConfig.from_dict(raw)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as err:
+        raise TokenFileError(f"{path}: set {name!r} has an invalid decoder adapter config: {err}") from None
+
+
+def decoder_shapes(cfg: DecoderConfig) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes a decoder adapter stores, by key (``affine``, ``lora.<i>.A``, ``lora.<i>.B``).
+
+    >>> decoder_shapes(DecoderConfig("lora", (8,), 2, 2.0, ((0, 0, (8, 3, 3, 3)),)))
+    {'lora.0.A': (2, 3, 3, 3), 'lora.0.B': (8, 2, 1, 1)}
+    """
+    if cfg.kind == "affine":
+        return {"affine": (2, sum(cfg.channels))}
+    out = {}
+    for i, (_, _, shape) in enumerate(cfg.targets):
+        if len(shape) == 4:  # Conv2d (out, in, kh, kw): PEFT's A is a conv of the same kernel, B a 1x1 conv
+            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, *shape[1:]), (shape[0], cfg.rank, 1, 1)
+        else:  # Linear (out, in)
+            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, shape[1]), (shape[0], cfg.rank)
+    return out
 
 
 def read_metadata(path: str | PathLike[str]) -> dict[str, Any]:

@@ -9,6 +9,10 @@ It is registered on the model (so ``.to()``, ``.half()``, ``deepcopy`` and DDP
 carry the tokens along), but kept out of the model's ``state_dict()``: the
 model's own checkpoint keys and values are exactly what they were. Tokens are
 saved with `CalibrationTokens.save` instead.
+
+A set may also carry a decoder adapter (`tokenadapt.decoder`): selecting the set turns
+both on, ``use(None)`` / `disabled` / `remove` turn both off. A set may hold no tokens at
+all (``with_tokens=False``): then it is its decoder adapter alone.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from torch import nn
 
 from .backends.registry import BlockSpec
 from .config import Init, Mode, TokenSetConfig
+from .decoder import DecoderAdapters, DecoderConfig
 from .io import write_token_file
 from .patch import TokenForward, unpatch_block
 
@@ -68,6 +73,8 @@ class CalibrationTokens(nn.Module):
         self._enabled = True
         self._removed = False
         self._carry: dict[tuple[str, int], torch.Tensor] = {}
+        self._tokenless: set[str] = set()  # sets that are a decoder adapter only
+        self.decoder: DecoderAdapters | None = None
         # (parameter, its requires_grad before patching): frozen by attach, restored by remove().
         self._frozen: list[tuple[nn.Parameter, bool]] = (
             [(p, p.requires_grad) for p in model.parameters()] if freeze_base else []
@@ -107,17 +114,41 @@ class CalibrationTokens(nn.Module):
     def __getitem__(self, name: str) -> nn.Parameter:
         """The token tensor of set `name`, shape ``(L, M, F)`` (L = 1 for single/shared)."""
         self._check_known(name)
+        if name in self._tokenless:
+            raise KeyError(f"set {name!r} holds no tokens (it is a decoder adapter only); see parameters_of({name!r})")
         param: nn.Parameter = getattr(self, _PARAM_PREFIX + name)
         return param
 
+    def has_tokens(self, name: str) -> bool:
+        """False for a set that is a decoder adapter only."""
+        self._check_known(name)
+        return name not in self._tokenless
+
+    def decoder_config(self, name: str) -> DecoderConfig | None:
+        """The `DecoderConfig` of set `name`'s decoder adapter, or None."""
+        self._check_known(name)
+        return self.decoder.config(name) if self.decoder is not None else None
+
     def parameters_of(self, name: str) -> list[nn.Parameter]:
-        """The parameters of one set (what an optimizer for that camera needs)."""
-        return [self[name]]
+        """The parameters of one set: its tokens, then its decoder adapter's (what an optimizer for that camera needs)."""
+        self._check_known(name)
+        tokens = [] if name in self._tokenless else [self[name]]
+        return tokens + (self.decoder.parameters_of(name) if self.decoder is not None else [])
 
     def num_parameters(self, name: str | None = None) -> int:
-        """Token parameters of set `name`, or of all sets."""
+        """Parameters (tokens and decoder adapter) of set `name`, or of all sets."""
         names = self.names if name is None else [name]
-        return sum(self[n].numel() for n in names)
+        return sum(p.numel() for n in names for p in self.parameters_of(n))
+
+    def attach_decoder(self, stages: Sequence[nn.Module], channels: Sequence[int] | None = None) -> DecoderAdapters:
+        """The decoder adapters over `stages` (created on first use; later calls must name the same stages)."""
+        self._check_alive()
+        if self.decoder is not None:
+            if tuple(stages) != self.decoder.stages:
+                raise ValueError("decoder= differs from the stages this model's decoder adapters already use; use the same")
+            return self.decoder
+        self.decoder = DecoderAdapters(stages, self._root, channels)
+        return self.decoder
 
     def add_set(
         self,
@@ -143,10 +174,22 @@ class CalibrationTokens(nn.Module):
         self._check_free(cfg.name)
         return cfg
 
-    def insert_set(self, cfg: TokenSetConfig, data: torch.Tensor) -> None:
+    def insert_set(
+        self,
+        cfg: TokenSetConfig,
+        data: torch.Tensor | None,
+        decoder: DecoderConfig | None = None,
+        decoder_tensors: dict[str, torch.Tensor] | None = None,
+    ) -> None:
         """Register a set with its values ``(L, M, F)`` (any float dtype; moved to the blocks' device).
 
         The public way in for loaders (`load_calibration_tokens`) and for `add_set`.
+
+        Args:
+            cfg: the set's config.
+            data: its token values, or None for a set without tokens (then `decoder` is needed).
+            decoder: its decoder adapter (`attach_decoder` first), or None.
+            decoder_tensors: saved adapter values (`DecoderAdapters.tensors_of`); None: identity init.
 
         Raises:
             ValueError: `cfg` does not fit this model, its name is taken, or `data` has another shape.
@@ -158,24 +201,43 @@ class CalibrationTokens(nn.Module):
                 f"{self.num_blocks} of width {self.dim}"
             )
         self._check_free(cfg.name)
-        if tuple(data.shape) != cfg.shape:
+        if data is not None and tuple(data.shape) != cfg.shape:
             raise ValueError(f"set {cfg.name!r}: values of shape {tuple(data.shape)}; its config says {cfg.shape}")
-        ref = next(self._spec.blocks[0].parameters(), None)
-        device = ref.device if ref is not None else torch.device("cpu")
-        dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
-        param = nn.Parameter(data.to(device=device, dtype=dtype).clone())
-        self.register_parameter(_PARAM_PREFIX + cfg.name, param)
+        if data is None and decoder is None:
+            raise ValueError(f"set {cfg.name!r} has neither tokens nor a decoder adapter; give it one of them")
+        if decoder is not None:
+            if self.decoder is None:
+                raise ValueError(f"set {cfg.name!r} has a decoder adapter but the model has no decoder stages; "
+                                 "pass decoder= (e.g. adapter.decoder_stages())")
+            self.decoder.check_fits(decoder, f"set {cfg.name!r}")
+        if data is not None:
+            ref = next(self._spec.blocks[0].parameters(), None)
+            device = ref.device if ref is not None else torch.device("cpu")
+            dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
+            param = nn.Parameter(data.to(device=device, dtype=dtype).clone())
+            self.register_parameter(_PARAM_PREFIX + cfg.name, param)
+        else:
+            self._tokenless.add(cfg.name)
+        if decoder is not None and self.decoder is not None:
+            self.decoder.insert(cfg.name, decoder, decoder_tensors)
         self._configs[cfg.name] = cfg
         self._active = cfg.name
+        self._sync_decoder()
 
     def delete_set(self, name: str) -> None:
         """Remove set `name`; if it was active, no set is active afterwards."""
         self._check_known(name)
         del self._configs[name]
-        delattr(self, _PARAM_PREFIX + name)
+        if name in self._tokenless:
+            self._tokenless.discard(name)
+        else:
+            delattr(self, _PARAM_PREFIX + name)
         active = self._active
         if active == name or (isinstance(active, tuple) and name in active):
             self._active = None
+        if self.decoder is not None:
+            self.decoder.delete(name)
+            self._sync_decoder()
 
     # ------------------------------------------------------------ selection
     @property
@@ -196,6 +258,7 @@ class CalibrationTokens(nn.Module):
             if selection is not None:
                 self._check_known(selection)
             self._active = selection
+            self._sync_decoder()
             return
         if not isinstance(selection, Sequence) or not selection:
             raise TypeError(
@@ -205,7 +268,15 @@ class CalibrationTokens(nn.Module):
         for item in selection:
             if item is not None:
                 self._check_known(item)
+        if self.decoder is not None:
+            self.decoder.check_selection(tuple(selection))
         self._active = tuple(selection)
+        self._sync_decoder()
+
+    def _sync_decoder(self) -> None:
+        # The decoder adapters follow the selection; they are switched here, not per forward.
+        if self.decoder is not None:
+            self.decoder.select(self._active if self._enabled and not self._removed else None)
 
     @property
     def enabled(self) -> bool:
@@ -217,10 +288,12 @@ class CalibrationTokens(nn.Module):
         """Run the untouched base model inside this block, bit for bit."""
         previous = self._enabled
         self._enabled = False
+        self._sync_decoder()
         try:
             yield
         finally:
             self._enabled = previous
+            self._sync_decoder()
 
     # ----------------------------------------------------------- lifecycle
     def remove(self) -> None:
@@ -237,6 +310,8 @@ class CalibrationTokens(nn.Module):
         if root._modules.get(ATTR) is self:
             del root._modules[ATTR]
         self._carry.clear()
+        if self.decoder is not None:
+            self.decoder.remove()
         self._removed = True
 
     def save(
@@ -261,9 +336,11 @@ class CalibrationTokens(nn.Module):
         selected = list(self.names if names is None else names)
         for name in selected:
             self._check_known(name)
+        decoder = self.decoder
+        adapters = {n: (c, decoder.tensors_of(n)) for n in selected if decoder and (c := decoder.config(n))}
         return write_token_file(
-            path, {n: self[n] for n in selected}, {n: self._configs[n] for n in selected},
-            model_class=self.model_class, family=self.family, metadata=metadata,
+            path, {n: self[n] for n in selected if n not in self._tokenless}, {n: self._configs[n] for n in selected},
+            model_class=self.model_class, family=self.family, metadata=metadata, decoders=adapters,
         )
 
     def freeze_base(self) -> None:
@@ -272,7 +349,9 @@ class CalibrationTokens(nn.Module):
             param.requires_grad_(False)
 
     def extra_repr(self) -> str:
-        sets = ", ".join(f"{c.name}: {c.mode} m={c.m} layers={list(c.layers)}" for c in self._configs.values())
+        sets = ", ".join(f"{c.name}: " + ("no tokens" if c.name in self._tokenless else f"{c.mode} m={c.m} layers="
+                         f"{list(c.layers)}") + (f" decoder={d.kind}" if (d := self.decoder_config(c.name)) else "")
+                         for c in self._configs.values())
         return f"blocks={self.num_blocks}, dim={self.dim}, active={self._active!r}, sets=[{sets}]"
 
     # ---- state_dict: the model's checkpoint stays exactly the base model's.
@@ -337,7 +416,7 @@ class CalibrationTokens(nn.Module):
     def _run_set(self, forward: TokenForward, name: str | None, x: torch.Tensor, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         index = forward.index
         cfg = self._configs.get(name) if name is not None else None
-        if cfg is None or index not in cfg.layers:
+        if cfg is None or index not in cfg.layers or cfg.name in self._tokenless:
             return forward.original(x, *args, **kwargs)
         pos = cfg.layers.index(index)
         param = self[cfg.name]

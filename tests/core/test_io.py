@@ -39,14 +39,38 @@ def test_file_is_self_describing(saved):
     header = _raw_header(saved)
     assert header["cam_a"]["shape"] == [2, 4, 48]
     meta = json.loads(header["__metadata__"]["tokenadapt"])
-    assert meta["format_version"] == 1 and meta["tokenadapt_version"] == ta.__version__
+    assert meta["format_version"] == 2 and meta["tokenadapt_version"] == ta.__version__
     assert meta["num_blocks"] == 3 and meta["dim"] == 48
     assert meta["model_class"] == "timm.models.vision_transformer.VisionTransformer"
     assert meta["sets"]["cam_a"] == {
         "name": "cam_a", "mode": "layerwise", "layers": [0, 2], "m": 4, "dim": 48, "num_blocks": 3,
-        "init": "normal", "init_std": 0.02, "dtype": "float32",
+        "init": "normal", "init_std": 0.02, "dtype": "float32", "tokens": True, "decoder": None,
     }
     assert meta["user"] == {"camera": "fisheye 190"}
+
+
+def test_version_1_files_still_load(tmp_path):
+    # A file as tokenadapt wrote it before decoder adapters: format_version 1, no "tokens"/"decoder" entries.
+    values = torch.randn(2, 4, 48)
+    header = {"format_version": 1, "tokenadapt_version": "0.1.0", "model_class": "x.Y", "family": "timm",
+              "num_blocks": 3, "dim": 48, "user": {},
+              "sets": {"old": {"name": "old", "mode": "layerwise", "layers": [0, 2], "m": 4, "dim": 48,
+                               "num_blocks": 3, "init": "normal", "init_std": 0.02, "dtype": "float32"}}}
+    path = tmp_path / "v1.safetensors"
+    save_file({"old": values}, path, metadata={"format": "tokenadapt.calibration_tokens", "tokenadapt": json.dumps(header)})
+    tokens = ta.load_calibration_tokens(_vit(), path)
+    assert torch.equal(tokens["old"].detach(), values) and tokens.decoder is None
+
+
+def test_unknown_format_version_is_refused(tmp_path, saved):
+    header = _raw_header(saved)
+    meta = json.loads(header["__metadata__"]["tokenadapt"])
+    meta["format_version"] = 3
+    tensors = ta.read_token_file(saved)[1]
+    path = tmp_path / "v3.safetensors"
+    save_file(tensors, path, metadata={"format": "tokenadapt.calibration_tokens", "tokenadapt": json.dumps(meta)})
+    with pytest.raises(TokenFileError, match=r"format_version 3.*reads versions \[1, 2\]"):
+        ta.read_token_file(path)
 
 
 def test_size_is_payload_plus_at_most_4_kib(tmp_path):

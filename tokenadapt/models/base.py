@@ -4,8 +4,9 @@ A :class:`DepthAdapter` hides what differs between depth models behind one call:
 ``[0, 1]`` of shape ``(B, 3, H, W)`` go in, the model's native prediction ``(B, H, W)`` comes out
 (relative disparity for Depth Anything and MiDaS, metric depth for metric models). It also says
 where the encoder's transformer blocks are (``adapter.blocks``, what
-``tokenadapt.add_calibration_tokens(model, blocks=...)`` takes), the patch size, and the input
-normalization.
+``tokenadapt.add_calibration_tokens(model, blocks=...)`` takes), where its decoder is
+(``adapter.decoder_stages()``, what ``add_calibration_tokens(model, decoder=..., decoder_kind=...)``
+takes), the patch size, and the input normalization.
 
 Supporting another depth model is one small class::
 
@@ -121,6 +122,15 @@ class DepthAdapter(ABC):
     @abstractmethod
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """Run the model on normalized input ``(B, 3, H, W)``; return ``(B, h, w)`` at any h, w."""
+
+    def decoder_stages(self) -> list[nn.Module]:
+        """The decoder's stages in the order they run, for a decoder adapter (`tokenadapt.decoder`).
+
+        Each stage returns a feature map ``(B, C, h, w)``: the ``affine`` adapter scales and shifts
+        its channels; the ``lora`` adapter targets the Conv2d / Linear layers inside the stages. The
+        list's order is the stages' stable index in token files. Default: ``[]`` (no decoder adapter).
+        """
+        return []
 
     # -- shared behaviour --------------------------------------------------------------------
     @property

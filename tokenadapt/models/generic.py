@@ -46,6 +46,9 @@ class GenericAdapter(DepthAdapter):
         mean: per-channel input mean.
         std: per-channel input standard deviation.
         output_kind: ``"disparity"`` or ``"depth"``.
+        decoder: the decoder's stages in the order they run (each returning ``(B, C, h, w)``),
+            for a decoder adapter; ``None``: the model offers none. For the sandbox model:
+            ``[*model.fusion, model.head]``.
 
     >>> import timm
     >>> class TinyDepth(nn.Module):
@@ -74,6 +77,7 @@ class GenericAdapter(DepthAdapter):
         mean: tuple[float, float, float] = IMAGENET_MEAN,
         std: tuple[float, float, float] = IMAGENET_STD,
         output_kind: OutputKind = "disparity",
+        decoder: Sequence[nn.Module] | None = None,
     ) -> None:
         encoder = _find_encoder(model) if isinstance(model, nn.Module) else None
         if patch_size is None:
@@ -96,8 +100,15 @@ class GenericAdapter(DepthAdapter):
             raise TypeError("blocks must be a sequence of torch.nn.Module, one per transformer block")
         if forward is not None and not callable(forward):
             raise TypeError(f"forward must be callable (model, pixel_values) -> depth, got {forward!r}")
+        decoder = list(decoder) if decoder is not None else []
+        if not all(isinstance(m, nn.Module) for m in decoder):
+            raise TypeError("decoder must be a sequence of torch.nn.Module, one per decoder stage, in the order they run")
         self._blocks = blocks
+        self._decoder = decoder
         self._forward = forward or _call_model
+
+    def decoder_stages(self) -> list[nn.Module]:
+        return list(self._decoder)
 
     @property
     def blocks(self) -> list[nn.Module]:

@@ -32,6 +32,20 @@ def _patch(size: Any) -> int:
     return int(size[0] if isinstance(size, (list, tuple)) else size)
 
 
+def _dpt_decoder_stages(model: nn.Module) -> list[nn.Module]:
+    """DPT / Depth Anything: reassemble layers, the neck's 3x3 convolutions, fusion layers, head convolutions.
+
+    Stages without parameters (the hybrid's ``Identity`` reassemble slots) are left out; each
+    stage's output is a feature map ``(B, C, h, w)`` (the head's last convolution: ``C = 1``,
+    before its activation).
+    """
+    neck, head = model.neck, model.head
+    stages = [layer for layer in neck.reassemble_stage.layers if any(True for _ in layer.parameters())]
+    stages += list(neck.convs) + list(neck.fusion_stage.layers)
+    stages += [m for m in head.modules() if isinstance(m, nn.Conv2d)]
+    return stages
+
+
 def _encoder_layers(backbone: nn.Module, model: nn.Module) -> list[nn.Module]:
     layers = getattr(getattr(backbone, "encoder", None), "layer", None)
     if not isinstance(layers, nn.ModuleList):
@@ -72,6 +86,9 @@ class DepthAnythingAdapter(DepthAdapter):
     def blocks(self) -> list[nn.Module]:
         return _encoder_layers(self.model.backbone, self.model)
 
+    def decoder_stages(self) -> list[nn.Module]:
+        return _dpt_decoder_stages(self.model)
+
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
         return self.model(pixel_values=pixel_values).predicted_depth  # (B, H, W)
 
@@ -105,6 +122,9 @@ class DPTAdapter(DepthAdapter):
         if getattr(self.model, "backbone", None) is not None:
             return _encoder_layers(self.model.backbone, self.model)
         return _encoder_layers(self.model.dpt, self.model)
+
+    def decoder_stages(self) -> list[nn.Module]:
+        return _dpt_decoder_stages(self.model)
 
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
         model, config = self.model, self.model.config

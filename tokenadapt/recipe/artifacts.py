@@ -10,10 +10,11 @@ from typing import Any
 
 from torch.utils.data import Dataset
 
-from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.files import atomic_write, save_json
 from tokenadapt.recipe.run import TrainingRun
 
-__all__ = ["main_thread", "plot_losses", "progress_bar", "run_metadata", "save_result"]
+__all__ = ["main_thread", "parameter_counts", "plot_losses", "progress_bar", "run_metadata", "save_result",
+           "trained_summary"]
 
 
 def run_metadata(run: TrainingRun, data: Dataset) -> dict[str, Any]:
@@ -29,6 +30,26 @@ def run_metadata(run: TrainingRun, data: Dataset) -> dict[str, Any]:
         "steps": run.step,
         "loss": cfg.loss, "loss_frame": cfg.loss_frame, "supervised": cfg.supervised,
         "size": list(cfg.size), "lr": cfg.lr, "world_size": run.world, "seed": cfg.seed,
+        **parameter_counts(run),
+    }
+
+
+def parameter_counts(run: TrainingRun) -> dict[str, Any]:
+    """What the run trains: ``adapt``, the decoder adapter's kind and rank, and parameter counts by part."""
+    cfg = run.cfg
+    if run.tokens is None:
+        return {"adapt": "finetune", "trained_parameters": sum(p.numel() for p in run.params)}
+    tokens = run.tokens
+    name = cfg.set_name
+    decoder = tokens.decoder_config(name)
+    token_count = tokens[name].numel() if tokens.has_tokens(name) else 0
+    return {
+        "adapt": cfg.adapt,
+        "decoder_kind": decoder.kind if decoder is not None else None,
+        "decoder_rank": decoder.rank if decoder is not None and decoder.kind == "lora" else None,
+        "token_parameters": token_count,
+        "decoder_parameters": decoder.num_parameters if decoder is not None else 0,
+        "trained_parameters": tokens.num_parameters(name),
     }
 
 
@@ -53,13 +74,17 @@ def plot_losses(history: list[dict[str, float]], path: Path) -> None:
 def save_result(run: TrainingRun, data: Dataset, out: Path) -> tuple[Path | None, Path | None]:
     """Write the tokens (or the fine-tuned weights) with the run's metadata; rank 0 only.
 
+    Besides the file, ``out/trained.json`` records what was trained (`parameter_counts`) and
+    the file's size in bytes (``file_bytes``); `trained_summary` reads it back.
+
     Returns:
         ``(tokens_path, model_path)``, one of them None.
     """
     meta = run_metadata(run, data)
     if run.tokens is not None:
         path = out / "tokens.safetensors"
-        run.tokens.save(path, metadata=meta, names=[run.cfg.set_name])
+        size = run.tokens.save(path, metadata=meta, names=[run.cfg.set_name])
+        save_json(out / "trained.json", {**parameter_counts(run), "file_bytes": size})
         return path, None
     from safetensors.torch import save as st_save
 
@@ -67,7 +92,14 @@ def save_result(run: TrainingRun, data: Dataset, out: Path) -> tuple[Path | None
     tensors = {k: v.detach().cpu().contiguous() for k, v in run.model.state_dict().items()}
     blob = st_save(tensors, metadata={"tokenadapt_finetune": json.dumps(meta)})
     atomic_write(path, lambda f: f.write(blob))
+    save_json(out / "trained.json", {**parameter_counts(run), "file_bytes": len(blob)})
     return None, path
+
+
+def trained_summary(out: Path) -> dict[str, Any]:
+    """What `save_result` recorded in ``out/trained.json`` (parameter counts, ``file_bytes``); {} if absent."""
+    path = Path(out) / "trained.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def main_thread() -> bool:

@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 from tokenadapt._dataclass import strict_from_dict
 from tokenadapt.config import DEFAULT_M, Mode, check_token_options, normalize_layers
+from tokenadapt.decoder import DECODER_KINDS, DecoderKind
 from tokenadapt.recipe.loss import LOSSES, LossKind
 
 __all__ = ["DEFAULT_SOURCE_FOV", "TrainConfig", "option"]
@@ -55,6 +56,11 @@ class TrainConfig:
                     flag="--tokens-per-block", aliases=("--num-tokens",))  # never --m: torchrun reads it
     layers: tuple[int, ...] | None = option(None, "block indices that get tokens, e.g. 0,1,-1 (default: every block)")
     mode: Mode = option("layerwise", "layerwise: a set per block (paper); single: one set carried on; shared: one re-used")
+    adapt: Literal["tokens", "decoder", "tokens+decoder"] = option(
+        "tokens", "what trains: calibration tokens (paper), a decoder adapter alone (the set holds no tokens), or both")
+    decoder_kind: DecoderKind = option(
+        "affine", "decoder adapter: affine (per-channel scale and shift per decoder stage) or lora (PEFT, on its convs)")
+    decoder_rank: int = option(4, "LoRA rank of --decoder-kind lora")
     init_std: float = option(0.02, "standard deviation of the tokens' normal init")
     loss: LossKind = option("log_l1", "log_l1 (paper Eq. 3) or l1")
     loss_frame: Literal["perspective", "fisheye"] = option(
@@ -100,6 +106,7 @@ class TrainConfig:
         for name, options in choices.items():
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}={getattr(self, name)!r}; use one of {list(options)}")
+        self._check_adapt()
         if not (isinstance(self.teacher_cache_gb, (int, float)) and self.teacher_cache_gb >= 0):
             raise ValueError(f"teacher_cache_gb={self.teacher_cache_gb!r}; expected GiB >= 0 (0 turns the cache off)")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -117,6 +124,17 @@ class TrainConfig:
         self._check_range("coeff_range", self.coeff_range, -math.inf, math.inf)
         if len(self.size) != 2 or not all(isinstance(s, int) and s > 0 for s in self.size):
             raise ValueError(f"size={self.size!r}; expected (height, width) in pixels, e.g. (518, 518)")
+
+    def _check_adapt(self) -> None:
+        if self.adapt not in ("tokens", "decoder", "tokens+decoder"):
+            raise ValueError(f"adapt={self.adapt!r}; use one of ['tokens', 'decoder', 'tokens+decoder']")
+        if self.decoder_kind not in DECODER_KINDS:
+            raise ValueError(f"decoder_kind={self.decoder_kind!r}; use one of {list(DECODER_KINDS)}")
+        if isinstance(self.decoder_rank, bool) or not isinstance(self.decoder_rank, int) or self.decoder_rank < 1:
+            raise ValueError(f"decoder_rank={self.decoder_rank!r}; expected an int >= 1 (e.g. 4)")
+        if self.method == "finetune" and self.adapt != "tokens":
+            raise ValueError(f"adapt={self.adapt!r} with method='finetune': fine-tuning trains every weight; "
+                             "use method='tokens' with a decoder adapter, or adapt='tokens'")
 
     @staticmethod
     def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:

@@ -85,11 +85,7 @@ class TrainingRun:
         if cfg.method == "tokens":
             tokens = get_calibration_tokens(self.model)
             if tokens is None or cfg.set_name not in tokens.names:
-                gen = torch.Generator().manual_seed(cfg.seed)
-                tokens = add_calibration_tokens(
-                    self.model, layers=list(cfg.layers) if cfg.layers is not None else None, m=cfg.m, mode=cfg.mode,
-                    name=cfg.set_name, blocks=adapter.blocks, init_std=cfg.init_std, generator=gen,
-                )
+                tokens = self._new_set(adapter, cfg)
             tokens.use(cfg.set_name)
             # Removed again by close(): the user's model leaves training as it came, plus tokens.
             self.lean = lean_frozen_convs(self.model) if cfg.lean_convs else []
@@ -111,6 +107,27 @@ class TrainingRun:
         self.epoch, self.position = 0, 0  # position: batches of this epoch already used
         self.history: list[dict[str, float]] = []
         self.order = self._epoch_order()
+
+    @staticmethod
+    def _new_set(adapter: DepthAdapter, cfg: TrainConfig) -> Any:
+        """Add the run's set: tokens, a decoder adapter (``adapt``), or both; seeded by ``cfg.seed``."""
+        decoder = {}
+        if cfg.adapt != "tokens":
+            stages = adapter.decoder_stages()
+            if not stages:
+                raise ValueError(
+                    f"adapt={cfg.adapt!r}: {type(adapter).__name__} names no decoder stages; use a depth adapter "
+                    "with decoder_stages() (Depth Anything, DPT, GenericAdapter(decoder=...)) or adapt='tokens'")
+            decoder = dict(decoder=stages, decoder_kind=cfg.decoder_kind, decoder_rank=cfg.decoder_rank,
+                           with_tokens=cfg.adapt == "tokens+decoder")
+        gen = torch.Generator().manual_seed(cfg.seed)
+        # PEFT draws LoRA's A from the global generator: fork it so the init is a function of the seed.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            return add_calibration_tokens(
+                adapter.model, layers=list(cfg.layers) if cfg.layers is not None else None, m=cfg.m, mode=cfg.mode,
+                name=cfg.set_name, blocks=adapter.blocks, init_std=cfg.init_std, generator=gen, **decoder,
+            )
 
     def close(self) -> None:
         """Undo what the run installed on the model (lean convolutions); the tokens stay."""

@@ -1,0 +1,413 @@
+"""Decoder adapters: a small per-camera change to a depth model's decoder, owned by a token set.
+
+A token set may carry one decoder adapter. It acts on the decoder's *stages*: the modules a
+`DepthAdapter` names in `decoder_stages()` (DPT / Depth Anything: the reassemble layers, the
+projection convolutions, the fusion layers and the head's convolutions; your own model:
+``GenericAdapter(decoder=...)``), indexed by their position in that list, never by module path.
+
+- ``affine``: a per-channel scale and shift on each stage's output ``(B, C, ...)``, identity at
+  init (scale 1, shift 0): ``2 * sum(C)`` parameters. Stored as one ``(2, sum(C))`` tensor
+  (row 0 the scales, row 1 the shifts, stage after stage). Mixed-camera batches work: each
+  sample gets its own set's scale and shift (ones and zeros for samples without one).
+- ``lora``: LoRA (PEFT, ``pip install 'tokenadapt[peft]'``) on every ``Conv2d`` and ``Linear``
+  inside the stages (not ``ConvTranspose2d``: PEFT has no LoRA for it), one PEFT adapter per set
+  name, ``B = 0`` at init. PEFT switches adapters per module, not per sample, so a mixed batch
+  that involves a lora set is refused. While a lora set is attached, PEFT's layers wrap the
+  target modules (the model's state-dict keys gain ``base_layer`` / ``lora_*``, as with PEFT);
+  `DecoderAdapters.remove` (and deleting the last lora set) puts the original modules back.
+
+Stage outputs are modulated by replacing the stage's instance ``forward`` with a small callable
+object, for the reasons `tokenadapt.patch` gives (deepcopy and pickle keep working, module paths
+do not move); with no affine set selected the stage returns its output untouched, so the model
+is bit-exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, get_args
+
+import torch
+from torch import nn
+
+from ._dataclass import strict_from_dict
+
+__all__ = ["DECODER_KINDS", "DecoderAdapters", "DecoderConfig", "DecoderKind", "lora_targets", "stage_channels"]
+
+DecoderKind = Literal["affine", "lora"]
+DECODER_KINDS: tuple[str, ...] = get_args(DecoderKind)
+_LORA_TYPES = (nn.Conv2d, nn.Linear)
+Selection = str | tuple[str | None, ...] | None
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """What one set's decoder adapter is (rides in the token file's header).
+
+    Attributes:
+        kind: ``affine`` or ``lora``.
+        channels: output channels of each stage, in stage order (checked on load).
+        rank: LoRA rank (``lora`` only; 0 for ``affine``).
+        alpha: LoRA alpha (scaling ``alpha / rank``; ``lora`` only).
+        targets: for ``lora``, each adapted layer as ``(stage index, position of the layer among the
+            stage's Conv2d/Linear modules, its weight shape)``; empty for ``affine``.
+    """
+
+    kind: DecoderKind
+    channels: tuple[int, ...]
+    rank: int = 0
+    alpha: float = 0.0
+    targets: tuple[tuple[int, int, tuple[int, ...]], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.kind not in DECODER_KINDS:
+            raise ValueError(f"decoder kind={self.kind!r}; use one of {list(DECODER_KINDS)}")
+        if not self.channels or not all(type(c) is int and c >= 1 for c in self.channels):
+            raise ValueError(f"decoder channels={self.channels!r}; expected one int >= 1 per stage")
+        if self.kind == "lora":
+            if isinstance(self.rank, bool) or not isinstance(self.rank, int) or self.rank < 1:
+                raise ValueError(f"decoder rank={self.rank!r}; expected an int >= 1 (e.g. 4)")
+            if not self.targets:
+                raise ValueError("a lora decoder adapter needs at least one Conv2d or Linear in its stages")
+        targets = tuple((int(s), int(k), tuple(int(d) for d in shape)) for s, k, shape in self.targets)
+        object.__setattr__(self, "channels", tuple(self.channels))
+        object.__setattr__(self, "targets", targets)
+        object.__setattr__(self, "alpha", float(self.alpha))
+
+    @property
+    def num_parameters(self) -> int:
+        """Trainable parameters: ``2 sum(C)`` (affine) or ``r (in k_h k_w + out)`` per LoRA layer."""
+        if self.kind == "affine":
+            return 2 * sum(self.channels)
+        total = 0
+        for _, _, shape in self.targets:
+            out, fan_in = shape[0], int(torch.Size(shape[1:]).numel())
+            total += self.rank * (fan_in + out)
+        return total
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["channels"] = list(self.channels)
+        out["targets"] = [[s, k, list(shape)] for s, k, shape in self.targets]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DecoderConfig:
+        """Build from `to_dict` output, rejecting unknown keys.
+
+        >>> c = DecoderConfig("affine", (4, 2))
+        >>> DecoderConfig.from_dict(c.to_dict()) == c
+        True
+        """
+        return strict_from_dict(cls, data, what="decoder-adapter configs", tuples=("channels", "targets"))
+
+
+def stage_channels(stage: nn.Module) -> int:
+    """Output channels of a stage: its own width if it is a Conv/Linear, else its last such layer's.
+
+    >>> stage_channels(nn.Sequential(nn.Conv2d(3, 8, 1), nn.ReLU(), nn.Conv2d(8, 5, 1)))
+    5
+    """
+    for module in reversed([stage, *stage.modules()] if isinstance(stage, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear))
+                           else list(stage.modules())):
+        if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+            return module.out_channels
+        if isinstance(module, nn.Linear):
+            return module.out_features
+    raise ValueError(
+        f"cannot tell the output channels of decoder stage {type(stage).__name__}: it has no Conv2d, "
+        "ConvTranspose2d or Linear; pass decoder_channels= with one int per stage"
+    )
+
+
+def lora_targets(stages: Sequence[nn.Module]) -> list[tuple[int, int, nn.Module]]:
+    """``(stage index, position among the stage's Conv2d/Linear layers, layer)`` for every LoRA target.
+
+    A layer shared by two stages is listed once, under the first.
+    """
+    seen: set[int] = set()
+    out = []
+    for s, stage in enumerate(stages):
+        layers = [m for m in stage.modules() if isinstance(m, _LORA_TYPES)]
+        for k, layer in enumerate(layers):
+            if id(layer) not in seen:
+                seen.add(id(layer))
+                out.append((s, k, layer))
+    return out
+
+
+class StageForward:
+    """The forward installed on a decoder stage: run it as before, then let the runner modulate the output."""
+
+    def __init__(self, stage: nn.Module, index: int, runner: DecoderAdapters, own_forward: Any) -> None:
+        self.stage, self.index, self.runner, self.own_forward = stage, index, runner, own_forward
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self.own_forward is not None:
+            out = self.own_forward(*args, **kwargs)
+        else:
+            out = type(self.stage).forward(self.stage, *args, **kwargs)
+        return self.runner.run_stage(self.index, out)
+
+
+def _require_peft() -> Any:
+    try:
+        import peft
+    except ImportError as err:
+        raise ImportError(
+            "decoder_kind='lora' needs PEFT; install it with pip install 'tokenadapt[peft]'"
+        ) from err
+    return peft
+
+
+class DecoderAdapters(nn.Module):
+    """The decoder adapters of one model's token sets; owned by its `CalibrationTokens`.
+
+    Args:
+        stages: the decoder's stages in order (see the module docstring).
+        model: the whole model (to find each LoRA target's parent module).
+        channels: output channels per stage; None infers them with `stage_channels`.
+    """
+
+    def __init__(self, stages: Sequence[nn.Module], model: nn.Module, channels: Sequence[int] | None = None) -> None:
+        super().__init__()
+        stages = tuple(stages)
+        if not stages or not all(isinstance(s, nn.Module) for s in stages):
+            raise TypeError("decoder= must be a non-empty sequence of torch.nn.Module (the decoder's stages, in order)")
+        if len({id(s) for s in stages}) != len(stages):
+            raise ValueError("decoder= lists a stage twice; list each stage once")
+        found = tuple(stage_channels(s) for s in stages) if channels is None else tuple(channels)
+        if len(found) != len(stages) or not all(type(c) is int and c >= 1 for c in found):
+            raise ValueError(f"decoder_channels={list(found)}; expected {len(stages)} ints >= 1, one per stage")
+        for stage in stages:
+            if isinstance(stage.__dict__.get("forward"), StageForward):
+                raise ValueError(f"decoder stage {type(stage).__name__} already carries a decoder adapter; remove() it first")
+        object.__setattr__(self, "_stages", stages)
+        object.__setattr__(self, "_model", model)
+        object.__setattr__(self, "_holder", None)  # PEFT's view of the targets' parents (not a submodule)
+        self.channels = found
+        self._configs: dict[str, DecoderConfig] = {}
+        self._selection: Selection = None
+        self._lora_targets: list[tuple[nn.Module, str]] = []  # (parent, child name) of each wrapped layer
+        for index, stage in enumerate(stages):
+            object.__setattr__(stage, "forward", StageForward(stage, index, self, stage.__dict__.get("forward")))
+
+    @property
+    def stages(self) -> tuple[nn.Module, ...]:
+        return self._stages
+
+    def config(self, name: str) -> DecoderConfig | None:
+        return self._configs.get(name)
+
+    # ------------------------------------------------------------------ sets
+    def new_config(self, kind: str, rank: int = 4, alpha: float | None = None) -> DecoderConfig:
+        """The validated config of a new adapter on these stages; changes nothing."""
+        if kind not in DECODER_KINDS:
+            raise ValueError(f"decoder_kind={kind!r}; use one of {list(DECODER_KINDS)}")
+        if kind == "affine":
+            return DecoderConfig("affine", self.channels)
+        _require_peft()
+        targets = tuple((s, k, tuple(layer.weight.shape)) for s, k, layer in lora_targets(self._stages))
+        if not targets:
+            raise ValueError("decoder_kind='lora': the decoder stages hold no Conv2d or Linear layer; use 'affine'")
+        return DecoderConfig("lora", self.channels, rank, float(rank if alpha is None else alpha), targets)
+
+    def check_fits(self, cfg: DecoderConfig, what: str) -> None:
+        """Raise ValueError (naming `what`) unless `cfg` was made for stages like these."""
+        if cfg.channels != self.channels:
+            raise ValueError(
+                f"{what}: its decoder adapter is for {len(cfg.channels)} stages of widths {list(cfg.channels)}; "
+                f"this model's decoder has {len(self.channels)} of widths {list(self.channels)}. Load it into "
+                "the model it was trained for"
+            )
+        if cfg.kind == "lora":
+            here = tuple((s, k, tuple(layer.weight.shape)) for s, k, layer in lora_targets(self._stages))
+            if here != cfg.targets:
+                raise ValueError(f"{what}: its LoRA layers {list(cfg.targets)} do not match this decoder's {list(here)}")
+
+    def insert(self, name: str, cfg: DecoderConfig, tensors: dict[str, torch.Tensor] | None = None) -> None:
+        """Add set `name`'s adapter; `tensors` (from `tensors_of`) restores saved values."""
+        self.check_fits(cfg, f"set {name!r}")
+        ref = next((p for s in self._stages for p in s.parameters()), None)
+        device = ref.device if ref is not None else torch.device("cpu")
+        dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
+        if cfg.kind == "affine":
+            data = torch.stack([torch.ones(sum(cfg.channels)), torch.zeros(sum(cfg.channels))])  # (2, sum C)
+            if tensors is not None:
+                data = tensors["affine"]
+            self.register_parameter("affine_" + name, nn.Parameter(data.to(device=device, dtype=dtype).clone()))
+        else:
+            self._inject_lora(name, cfg)
+            if tensors is not None:
+                with torch.no_grad():
+                    for i, (a, b) in enumerate(self._lora_pairs(name)):
+                        a.copy_(tensors[f"lora.{i}.A"])
+                        b.copy_(tensors[f"lora.{i}.B"])
+        self._configs[name] = cfg
+        self.select(self._selection)
+
+    def _inject_lora(self, name: str, cfg: DecoderConfig) -> None:
+        peft = _require_peft()
+        from peft.tuners.tuners_utils import BaseTunerLayer
+
+        if self._holder is None:
+            parents = {id(child): parent for parent in self._model.modules() for child in parent.children()}
+            holder = nn.Module()
+            layers = [layer for _, _, layer in lora_targets(self._stages)]
+            for s, k, layer in lora_targets(self._stages):
+                if id(layer) not in parents:
+                    raise ValueError(f"decoder stage {s}'s layer {k} is not inside the model; pass the model's own modules")
+                if parents[id(layer)] not in holder.children():
+                    holder.add_module(f"p{len(list(holder.children()))}", parents[id(layer)])
+            # Names as PEFT will walk them (a parent nested in another is reached through the outer one).
+            paths = {id(m): name for name, m in holder.named_modules()}
+            names = [paths[id(layer)] for layer in layers]
+            targets = []
+            for path in names:
+                parent_path, _, child = path.rpartition(".")
+                targets.append((holder.get_submodule(parent_path), child))
+            object.__setattr__(self, "_holder", holder)
+            object.__setattr__(self, "_holder_names", names)
+            self._lora_targets = targets
+        flags = [(p, p.requires_grad) for p in self._holder.parameters()]
+        config = peft.LoraConfig(r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=0.0, target_modules=self._holder_names)
+        peft.inject_adapter_in_model(config, self._holder, adapter_name=name)
+        for param, flag in flags:  # PEFT freezes everything but the adapters; the base keeps its own flags
+            param.requires_grad_(flag)
+        for layer in self._lora_layers():
+            if not isinstance(layer, BaseTunerLayer):
+                raise RuntimeError(f"PEFT did not wrap {type(layer).__name__}; cannot attach a lora decoder adapter")
+
+    def _lora_layers(self) -> list[Any]:
+        return [getattr(parent, child) for parent, child in self._lora_targets]
+
+    def _lora_pairs(self, name: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return [(layer.lora_A[name].weight, layer.lora_B[name].weight) for layer in self._lora_layers()]
+
+    def delete(self, name: str) -> None:
+        cfg = self._configs.pop(name, None)
+        if cfg is None:
+            return
+        if cfg.kind == "affine":
+            delattr(self, "affine_" + name)
+        else:
+            for layer in self._lora_layers():
+                layer.delete_adapter(name)
+            if not any(c.kind == "lora" for c in self._configs.values()):
+                self._unwrap_lora()
+        self.select(self._selection)
+
+    def parameters_of(self, name: str) -> list[nn.Parameter]:
+        """Set `name`'s adapter parameters (empty when the set has no decoder adapter)."""
+        cfg = self._configs.get(name)
+        if cfg is None:
+            return []
+        if cfg.kind == "affine":
+            return [getattr(self, "affine_" + name)]
+        return [w for pair in self._lora_pairs(name) for w in pair]
+
+    def tensors_of(self, name: str) -> dict[str, torch.Tensor]:
+        """Set `name`'s adapter values by file key: ``affine`` ``(2, sum C)``, or ``lora.{i}.A`` / ``.B``."""
+        cfg = self._configs[name]
+        if cfg.kind == "affine":
+            return {"affine": getattr(self, "affine_" + name)}
+        out = {}
+        for i, (a, b) in enumerate(self._lora_pairs(name)):
+            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = a, b
+        return out
+
+    # ------------------------------------------------------------ selection
+    def check_selection(self, selection: Selection) -> None:
+        """Refuse a per-sample selection that mixes a lora set with anything else."""
+        if not isinstance(selection, tuple) or len(set(selection)) < 2:
+            return
+        lora = sorted({n for n in selection if n is not None and (c := self._configs.get(n)) and c.kind == "lora"})
+        if lora:
+            raise ValueError(
+                f"use({list(selection)}): sets {lora} carry a lora decoder adapter, which PEFT switches per module, "
+                "not per sample; run one set per batch (use('name')), or give mixed batches affine decoder adapters"
+            )
+
+    def select(self, selection: Selection) -> None:
+        """Make the adapters follow the tokens' selection (None: every adapter off, the base decoder)."""
+        self.check_selection(selection)
+        self._selection = selection
+        if not self._lora_targets:
+            return
+        names = set(selection) if isinstance(selection, tuple) else {selection}
+        lora = [n for n in names if n is not None and (c := self._configs.get(n)) and c.kind == "lora"]
+        for layer in self._lora_layers():
+            if lora:
+                layer.set_adapter(lora[0])
+                layer.enable_adapters(True)
+            else:
+                layer.enable_adapters(False)
+
+    def run_stage(self, index: int, out: Any) -> Any:
+        """Stage `index`'s output ``(B, C, ...)`` with the selected affine scale and shift applied."""
+        selection = self._selection
+        names = selection if isinstance(selection, tuple) else (selection,)
+        if not any(n is not None and (c := self._configs.get(n)) and c.kind == "affine" for n in names):
+            return out
+        if not isinstance(out, torch.Tensor) or out.ndim < 2 or out.shape[1] != self.channels[index]:
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(
+                f"decoder stage {index} returned {shape}; its affine adapter expects (B, {self.channels[index]}, ...). "
+                "Pass the right decoder_channels= or a stage that returns a feature map"
+            )
+        start = sum(self.channels[:index])
+        width = self.channels[index]
+        view = (-1, width) + (1,) * (out.ndim - 2)
+        if isinstance(selection, str):
+            param = getattr(self, "affine_" + selection)[:, start : start + width].to(out.dtype)  # (2, C)
+            return out * param[0].view(view) + param[1].view(view)
+        if len(selection) != out.shape[0]:  # type: ignore[arg-type]
+            raise ValueError(f"use() was given {len(selection)} per-sample selections but the decoder sees "  # type: ignore[arg-type]
+                             f"{out.shape[0]} samples; pass one entry per sample")
+        identity = torch.stack([torch.ones(width), torch.zeros(width)]).to(out)
+        rows = []
+        for name in selection:  # type: ignore[union-attr]
+            cfg = self._configs.get(name) if name is not None else None
+            kind = cfg.kind if cfg is not None else None
+            rows.append(getattr(self, "affine_" + name)[:, start : start + width].to(out.dtype) if kind == "affine"
+                        else identity)
+        params = torch.stack(rows, 1)  # (2, B, C)
+        return out * params[0].view(view) + params[1].view(view)
+
+    # ----------------------------------------------------------- lifecycle
+    def _unwrap_lora(self) -> None:
+        for parent, child in self._lora_targets:
+            layer = getattr(parent, child)
+            setattr(parent, child, layer.get_base_layer())
+        self._lora_targets = []
+        object.__setattr__(self, "_holder", None)
+
+    def remove(self) -> None:
+        """Restore every stage's forward and every LoRA-wrapped layer; the model is the base model again."""
+        for stage in self._stages:
+            forward = stage.__dict__.get("forward")
+            if isinstance(forward, StageForward):
+                del stage.__dict__["forward"]
+                if forward.own_forward is not None:
+                    object.__setattr__(stage, "forward", forward.own_forward)
+        if self._lora_targets:
+            self._unwrap_lora()
+        self._configs.clear()
+
+    def extra_repr(self) -> str:
+        sets = ", ".join(f"{n}: {c.kind}" + (f" r={c.rank}" if c.kind == "lora" else "") for n, c in self._configs.items())
+        return f"stages={len(self._stages)}, sets=[{sets}]"
+
+    # ---- state_dict: the adapters are saved with the tokens, never in the model's checkpoint.
+    def _save_to_state_dict(self, destination: dict[str, Any], prefix: str, keep_vars: bool) -> None:
+        if prefix == "":
+            super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        if prefix == "":
+            super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, *args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("DecoderAdapters is not called directly; call the model it is attached to")
