@@ -128,7 +128,7 @@ def lora_targets(stages: Sequence[nn.Module]) -> list[tuple[int, int, nn.Module]
     A layer shared by two stages is listed once, under the first.
     """
     seen: set[int] = set()
-    out = []
+    out: list[tuple[int, int, nn.Module]] = []
     for s, stage in enumerate(stages):
         layers = [m for m in stage.modules() if isinstance(m, _LORA_TYPES)]
         for k, layer in enumerate(layers):
@@ -136,6 +136,13 @@ def lora_targets(stages: Sequence[nn.Module]) -> list[tuple[int, int, nn.Module]
                 seen.add(id(layer))
                 out.append((s, k, layer))
     return out
+
+
+def _weight_shape(layer: nn.Module) -> tuple[int, ...]:
+    weight = layer.weight
+    if not isinstance(weight, torch.Tensor):
+        raise TypeError(f"{type(layer).__name__} has no weight tensor; it cannot take LoRA")
+    return tuple(weight.shape)
 
 
 class StageForward:
@@ -170,6 +177,11 @@ class DecoderAdapters(nn.Module):
         model: the whole model (to find each LoRA target's parent module).
         channels: output channels per stage; None infers them with `stage_channels`.
     """
+
+    _stages: tuple[nn.Module, ...]
+    _model: nn.Module
+    _holder: nn.Module | None
+    _holder_names: list[str]
 
     def __init__(self, stages: Sequence[nn.Module], model: nn.Module, channels: Sequence[int] | None = None) -> None:
         super().__init__()
@@ -209,7 +221,7 @@ class DecoderAdapters(nn.Module):
         if kind == "affine":
             return DecoderConfig("affine", self.channels)
         _require_peft()
-        targets = tuple((s, k, tuple(layer.weight.shape)) for s, k, layer in lora_targets(self._stages))
+        targets = tuple((s, k, _weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
         if not targets:
             raise ValueError("decoder_kind='lora': the decoder stages hold no Conv2d or Linear layer; use 'affine'")
         return DecoderConfig("lora", self.channels, rank, float(rank if alpha is None else alpha), targets)
@@ -223,7 +235,7 @@ class DecoderAdapters(nn.Module):
                 "the model it was trained for"
             )
         if cfg.kind == "lora":
-            here = tuple((s, k, tuple(layer.weight.shape)) for s, k, layer in lora_targets(self._stages))
+            here = tuple((s, k, _weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
             if here != cfg.targets:
                 raise ValueError(f"{what}: its LoRA layers {list(cfg.targets)} do not match this decoder's {list(here)}")
 
@@ -252,33 +264,38 @@ class DecoderAdapters(nn.Module):
         peft = _require_peft()
         from peft.tuners.tuners_utils import BaseTunerLayer
 
-        if self._holder is None:
-            parents = {id(child): parent for parent in self._model.modules() for child in parent.children()}
-            holder = nn.Module()
-            layers = [layer for _, _, layer in lora_targets(self._stages)]
-            for s, k, layer in lora_targets(self._stages):
-                if id(layer) not in parents:
-                    raise ValueError(f"decoder stage {s}'s layer {k} is not inside the model; pass the model's own modules")
-                if parents[id(layer)] not in holder.children():
-                    holder.add_module(f"p{len(list(holder.children()))}", parents[id(layer)])
-            # Names as PEFT will walk them (a parent nested in another is reached through the outer one).
-            paths = {id(m): name for name, m in holder.named_modules()}
-            names = [paths[id(layer)] for layer in layers]
-            targets = []
-            for path in names:
-                parent_path, _, child = path.rpartition(".")
-                targets.append((holder.get_submodule(parent_path), child))
-            object.__setattr__(self, "_holder", holder)
-            object.__setattr__(self, "_holder_names", names)
-            self._lora_targets = targets
-        flags = [(p, p.requires_grad) for p in self._holder.parameters()]
+        holder = self._holder if self._holder is not None else self._build_holder()
+        flags = [(p, p.requires_grad) for p in holder.parameters()]
         config = peft.LoraConfig(r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=0.0, target_modules=self._holder_names)
-        peft.inject_adapter_in_model(config, self._holder, adapter_name=name)
+        peft.inject_adapter_in_model(config, holder, adapter_name=name)
         for param, flag in flags:  # PEFT freezes everything but the adapters; the base keeps its own flags
             param.requires_grad_(flag)
         for layer in self._lora_layers():
             if not isinstance(layer, BaseTunerLayer):
                 raise RuntimeError(f"PEFT did not wrap {type(layer).__name__}; cannot attach a lora decoder adapter")
+
+    def _build_holder(self) -> nn.Module:
+        """A module whose children are the LoRA targets' parents: PEFT injects there, not into the model
+        (so PEFT's bookkeeping, e.g. ``peft_config``, never lands on the user's model)."""
+        parents = {id(child): parent for parent in self._model.modules() for child in parent.children()}
+        holder = nn.Module()
+        layers = [layer for _, _, layer in lora_targets(self._stages)]
+        for s, k, layer in lora_targets(self._stages):
+            if id(layer) not in parents:
+                raise ValueError(f"decoder stage {s}'s layer {k} is not inside the model; pass the model's own modules")
+            if parents[id(layer)] not in holder.children():
+                holder.add_module(f"p{len(list(holder.children()))}", parents[id(layer)])
+        # Names as PEFT will walk them (a parent nested in another is reached through the outer one).
+        paths = {id(m): name for name, m in holder.named_modules()}
+        names = [paths[id(layer)] for layer in layers]
+        targets = []
+        for path in names:
+            parent_path, _, child = path.rpartition(".")
+            targets.append((holder.get_submodule(parent_path), child))
+        object.__setattr__(self, "_holder", holder)
+        object.__setattr__(self, "_holder_names", names)
+        self._lora_targets = targets
+        return holder
 
     def _lora_layers(self) -> list[Any]:
         return [getattr(parent, child) for parent, child in self._lora_targets]
@@ -306,7 +323,7 @@ class DecoderAdapters(nn.Module):
             return []
         if cfg.kind == "affine":
             return [getattr(self, "affine_" + name)]
-        return [w for pair in self._lora_pairs(name) for w in pair]
+        return [w for pair in self._lora_pairs(name) for w in pair]  # type: ignore[misc]
 
     def tensors_of(self, name: str) -> dict[str, torch.Tensor]:
         """Set `name`'s adapter values by file key: ``affine`` ``(2, sum C)``, or ``lora.{i}.A`` / ``.B``."""
@@ -370,9 +387,10 @@ class DecoderAdapters(nn.Module):
         rows = []
         for name in selection:  # type: ignore[union-attr]
             cfg = self._configs.get(name) if name is not None else None
-            kind = cfg.kind if cfg is not None else None
-            rows.append(getattr(self, "affine_" + name)[:, start : start + width].to(out.dtype) if kind == "affine"
-                        else identity)
+            if name is not None and cfg is not None and cfg.kind == "affine":
+                rows.append(getattr(self, "affine_" + name)[:, start : start + width].to(out.dtype))
+            else:
+                rows.append(identity)
         params = torch.stack(rows, 1)  # (2, B, C)
         return out * params[0].view(view) + params[1].view(view)
 

@@ -314,7 +314,7 @@ def decoder_shapes(cfg: DecoderConfig) -> dict[str, tuple[int, ...]]:
     """
     if cfg.kind == "affine":
         return {"affine": (2, sum(cfg.channels))}
-    out = {}
+    out: dict[str, tuple[int, ...]] = {}
     for i, (_, _, shape) in enumerate(cfg.targets):
         if len(shape) == 4:  # Conv2d (out, in, kh, kw): PEFT's A is a conv of the same kernel, B a 1x1 conv
             out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, *shape[1:]), (shape[0], cfg.rank, 1, 1)

@@ -13,14 +13,13 @@ import json
 import pytest
 import torch
 from safetensors.torch import save_file
-from tokenadapt_lab import tiny
 
 import tokenadapt as ta
 from tokenadapt.decoder import DecoderAdapters, DecoderConfig, StageForward, stage_channels
 from tokenadapt.io import read_token_file
 from tokenadapt.models import GenericAdapter, adapter_for
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel
-
+from tokenadapt_lab import tiny
 
 
 def _sandbox(features: int = 16) -> GenericAdapter:
