@@ -34,7 +34,15 @@ from torch import nn
 
 from ._dataclass import strict_from_dict
 
-__all__ = ["DECODER_KINDS", "DecoderAdapters", "DecoderConfig", "DecoderKind", "lora_targets", "stage_channels"]
+__all__ = [
+    "DECODER_KINDS",
+    "DecoderAdapters",
+    "DecoderConfig",
+    "DecoderKind",
+    "decoder_shapes",
+    "lora_targets",
+    "stage_channels",
+]
 
 DecoderKind = Literal["affine", "lora"]
 DECODER_KINDS: tuple[str, ...] = get_args(DecoderKind)
@@ -102,6 +110,23 @@ class DecoderConfig:
         True
         """
         return strict_from_dict(cls, data, what="decoder-adapter configs", tuples=("channels", "targets"))
+
+
+def decoder_shapes(cfg: DecoderConfig) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes a decoder adapter stores, by key (``affine``, ``lora.<i>.A``, ``lora.<i>.B``).
+
+    >>> decoder_shapes(DecoderConfig("lora", (8,), 2, 2.0, ((0, 0, (8, 3, 3, 3)),)))
+    {'lora.0.A': (2, 3, 3, 3), 'lora.0.B': (8, 2, 1, 1)}
+    """
+    if cfg.kind == "affine":
+        return {"affine": (2, sum(cfg.channels))}
+    out: dict[str, tuple[int, ...]] = {}
+    for i, (_, _, shape) in enumerate(cfg.targets):
+        if len(shape) == 4:  # Conv2d (out, in, kh, kw): PEFT's A is a conv of the same kernel, B a 1x1 conv
+            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, *shape[1:]), (shape[0], cfg.rank, 1, 1)
+        else:  # Linear (out, in)
+            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, shape[1]), (shape[0], cfg.rank)
+    return out
 
 
 def stage_channels(stage: nn.Module) -> int:
@@ -242,6 +267,12 @@ class DecoderAdapters(nn.Module):
     def insert(self, name: str, cfg: DecoderConfig, tensors: dict[str, torch.Tensor] | None = None) -> None:
         """Add set `name`'s adapter; `tensors` (from `tensors_of`) restores saved values."""
         self.check_fits(cfg, f"set {name!r}")
+        if name in self._configs:
+            raise ValueError(f"set {name!r} already has a decoder adapter; delete it first")
+        if tensors is not None:
+            found = {k: tuple(v.shape) for k, v in tensors.items()}
+            if found != decoder_shapes(cfg):
+                raise ValueError(f"set {name!r}: decoder tensors {found}; its config says {decoder_shapes(cfg)}")
         ref = next((p for s in self._stages for p in s.parameters()), None)
         device = ref.device if ref is not None else torch.device("cpu")
         dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32

@@ -40,7 +40,7 @@ from safetensors.torch import save as st_save
 from ._atomic import atomic_write
 from ._version import __version__
 from .config import TokenSetConfig
-from .decoder import DecoderConfig
+from .decoder import DecoderConfig, decoder_shapes
 
 __all__ = [
     "DECODER_PREFIX",
@@ -48,7 +48,6 @@ __all__ = [
     "FORMAT_VERSION",
     "READABLE_VERSIONS",
     "TokenFileError",
-    "decoder_shapes",
     "read_metadata",
     "read_token_file",
     "write_token_file",
@@ -304,23 +303,6 @@ def _parse_decoder(raw: object, name: str, path: Path) -> DecoderConfig | None:
         return DecoderConfig.from_dict(raw)  # type: ignore[arg-type]
     except (TypeError, ValueError) as err:
         raise TokenFileError(f"{path}: set {name!r} has an invalid decoder adapter config: {err}") from None
-
-
-def decoder_shapes(cfg: DecoderConfig) -> dict[str, tuple[int, ...]]:
-    """The tensor shapes a decoder adapter stores, by key (``affine``, ``lora.<i>.A``, ``lora.<i>.B``).
-
-    >>> decoder_shapes(DecoderConfig("lora", (8,), 2, 2.0, ((0, 0, (8, 3, 3, 3)),)))
-    {'lora.0.A': (2, 3, 3, 3), 'lora.0.B': (8, 2, 1, 1)}
-    """
-    if cfg.kind == "affine":
-        return {"affine": (2, sum(cfg.channels))}
-    out: dict[str, tuple[int, ...]] = {}
-    for i, (_, _, shape) in enumerate(cfg.targets):
-        if len(shape) == 4:  # Conv2d (out, in, kh, kw): PEFT's A is a conv of the same kernel, B a 1x1 conv
-            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, *shape[1:]), (shape[0], cfg.rank, 1, 1)
-        else:  # Linear (out, in)
-            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, shape[1]), (shape[0], cfg.rank)
-    return out
 
 
 def read_metadata(path: str | PathLike[str]) -> dict[str, Any]:

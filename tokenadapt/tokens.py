@@ -210,6 +210,8 @@ class CalibrationTokens(nn.Module):
                 raise ValueError(f"set {cfg.name!r} has a decoder adapter but the model has no decoder stages; "
                                  "pass decoder= (e.g. adapter.decoder_stages())")
             self.decoder.check_fits(decoder, f"set {cfg.name!r}")
+        if decoder is not None and self.decoder is not None:  # first: it validates its tensors before acting
+            self.decoder.insert(cfg.name, decoder, decoder_tensors)
         if data is not None:
             ref = next(self._spec.blocks[0].parameters(), None)
             device = ref.device if ref is not None else torch.device("cpu")
@@ -218,8 +220,6 @@ class CalibrationTokens(nn.Module):
             self.register_parameter(_PARAM_PREFIX + cfg.name, param)
         else:
             self._tokenless.add(cfg.name)
-        if decoder is not None and self.decoder is not None:
-            self.decoder.insert(cfg.name, decoder, decoder_tensors)
         self._configs[cfg.name] = cfg
         self._active = cfg.name
         self._sync_decoder()

@@ -290,3 +290,12 @@ def test_stages_of_another_models_adapters_are_refused():
     DecoderAdapters(adapter.decoder_stages(), adapter.model)  # someone else's adapters on these stages
     with pytest.raises(ValueError, match="already carries a decoder adapter"):
         _attach(adapter, "affine")
+
+
+def test_insert_set_checks_decoder_tensors_before_acting():
+    adapter, _ = _build("generic_sandbox")
+    tokens = _attach(adapter, "affine")
+    cfg = tokens.new_config("other", None, 2, "layerwise", "normal", 0.02)
+    with pytest.raises(ValueError, match=r"decoder tensors \{'affine': \(2, 3\)\}; its config says \{'affine': \(2, 65\)\}"):
+        tokens.insert_set(cfg, None, tokens.decoder_config("cam"), {"affine": torch.ones(2, 3)})
+    assert tokens.names == ["cam"] and tokens.decoder.config("other") is None
