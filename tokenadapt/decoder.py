@@ -410,7 +410,7 @@ class DecoderAdapters(nn.Module):
         view = (-1, width) + (1,) * (out.ndim - 2)
         if isinstance(selection, str):
             param = getattr(self, "affine_" + selection)[:, start : start + width].to(out.dtype)  # (2, C)
-            return out * param[0].view(view) + param[1].view(view)
+            return torch.addcmul(param[1].view(view), out, param[0].view(view))  # shift + out * scale, one kernel
         if len(selection) != out.shape[0]:  # type: ignore[arg-type]
             raise ValueError(f"use() was given {len(selection)} per-sample selections but the decoder sees "  # type: ignore[arg-type]
                              f"{out.shape[0]} samples; pass one entry per sample")
@@ -423,7 +423,7 @@ class DecoderAdapters(nn.Module):
             else:
                 rows.append(identity)
         params = torch.stack(rows, 1)  # (2, B, C)
-        return out * params[0].view(view) + params[1].view(view)
+        return torch.addcmul(params[1].view(view), out, params[0].view(view))
 
     # ----------------------------------------------------------- lifecycle
     def _unwrap_lora(self) -> None:

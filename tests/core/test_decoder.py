@@ -299,3 +299,12 @@ def test_insert_set_checks_decoder_tensors_before_acting():
     with pytest.raises(ValueError, match=r"decoder tensors \{'affine': \(2, 3\)\}; its config says \{'affine': \(2, 65\)\}"):
         tokens.insert_set(cfg, None, tokens.decoder_config("cam"), {"affine": torch.ones(2, 3)})
     assert tokens.names == ["cam"] and tokens.decoder.config("other") is None
+
+
+def test_lora_without_peft_names_the_extra(monkeypatch):
+    adapter, _ = _build("generic_sandbox")
+    monkeypatch.setitem(__import__("sys").modules, "peft", None)  # as if PEFT were not installed
+    with pytest.raises(ImportError, match=r"pip install 'tokenadapt\[peft\]'"):
+        _attach(adapter, "lora")
+    _assert_untouched(adapter)
+    _attach(adapter, "affine")  # the affine adapter needs nothing beyond the core
