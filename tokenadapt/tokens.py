@@ -12,7 +12,9 @@ saved with `CalibrationTokens.save` instead.
 
 A set may also carry a decoder adapter (`tokenadapt.decoder`): selecting the set turns
 both on, ``use(None)`` / `disabled` / `remove` turn both off. A set may hold no tokens at
-all (``with_tokens=False``): then it is its decoder adapter alone.
+all (``with_tokens=False``): then it is its decoder adapter alone. (A ``lora`` decoder adapter
+is the one exception to the untouched ``state_dict()``: PEFT's layers wrap the decoder's
+convolutions while it is attached; `remove` puts the original modules back.)
 """
 
 from __future__ import annotations
