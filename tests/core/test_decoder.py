@@ -308,3 +308,19 @@ def test_lora_without_peft_names_the_extra(monkeypatch):
         _attach(adapter, "lora")
     _assert_untouched(adapter)
     _attach(adapter, "affine")  # the affine adapter needs nothing beyond the core
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_patched_model_pickles_with_its_adapters(kind):
+    import pickle
+
+    adapter, x = _build("generic_sandbox")
+    tokens = _attach(adapter, kind)
+    _perturb(tokens, "cam")
+    on = _run(adapter, x)
+    clone = pickle.loads(pickle.dumps(adapter.model))
+    assert torch.equal(_run(GenericAdapter(clone, blocks=list(clone.blocks), patch_size=8, mean=(0.0, 0.0, 0.0),
+                                           std=(1.0, 1.0, 1.0)), x), on)
+    ta.get_calibration_tokens(clone).use(None)
+    tokens.use(None)
+    assert torch.equal(clone(x), adapter.model(x))
