@@ -1,173 +1,21 @@
-"""Decoder adapters: a small per-camera change to a depth model's decoder, owned by a token set.
+"""`DecoderAdapters`: the decoder adapters of one model's token sets, switched with the tokens.
 
-A token set may carry one decoder adapter. It acts on the decoder's *stages*: the modules a
-`DepthAdapter` names in `decoder_stages()` (DPT / Depth Anything: the reassemble layers, the
-projection convolutions, the fusion layers and the head's convolutions; your own model:
-``GenericAdapter(decoder=...)``), indexed by their position in that list, never by module path.
-
-- ``affine``: a per-channel scale and shift on each stage's output ``(B, C, ...)``, identity at
-  init (scale 1, shift 0): ``2 * sum(C)`` parameters. Stored as one ``(2, sum(C))`` tensor
-  (row 0 the scales, row 1 the shifts, stage after stage). Mixed-camera batches work: each
-  sample gets its own set's scale and shift (ones and zeros for samples without one).
-- ``lora``: LoRA (PEFT, ``pip install 'tokenadapt[peft]'``) on every ``Conv2d`` and ``Linear``
-  inside the stages (not ``ConvTranspose2d``: PEFT has no LoRA for it), one PEFT adapter per set
-  name, ``B = 0`` at init. PEFT switches adapters per module, not per sample, so a mixed batch
-  that involves a lora set is refused. While a lora set is attached, PEFT's layers wrap the
-  target modules (the model's state-dict keys gain ``base_layer`` / ``lora_*``, as with PEFT);
-  `DecoderAdapters.remove` (and deleting the last lora set) puts the original modules back.
-
-Stage outputs are modulated by replacing the stage's instance ``forward`` with a small callable
-object, for the reasons `tokenadapt.patch` gives (deepcopy and pickle keep working, module paths
-do not move); with no affine set selected the stage returns its output untouched, so the model
-is bit-exact.
+See `tokenadapt.decoder` for the two kinds and what switching guarantees.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Any
 
 import torch
 from torch import nn
 
-from ._dataclass import strict_from_dict
+from .config import DECODER_KINDS, DecoderConfig, decoder_shapes, lora_targets, stage_channels, weight_shape
 
-__all__ = [
-    "DECODER_KINDS",
-    "DecoderAdapters",
-    "DecoderConfig",
-    "DecoderKind",
-    "decoder_shapes",
-    "lora_targets",
-    "stage_channels",
-]
+__all__ = ["DecoderAdapters", "Selection", "StageForward"]
 
-DecoderKind = Literal["affine", "lora"]
-DECODER_KINDS: tuple[str, ...] = get_args(DecoderKind)
-_LORA_TYPES = (nn.Conv2d, nn.Linear)
 Selection = str | tuple[str | None, ...] | None
-
-
-@dataclass(frozen=True)
-class DecoderConfig:
-    """What one set's decoder adapter is (rides in the token file's header).
-
-    Attributes:
-        kind: ``affine`` or ``lora``.
-        channels: output channels of each stage, in stage order (checked on load).
-        rank: LoRA rank (``lora`` only; 0 for ``affine``).
-        alpha: LoRA alpha (scaling ``alpha / rank``; ``lora`` only).
-        targets: for ``lora``, each adapted layer as ``(stage index, position of the layer among the
-            stage's Conv2d/Linear modules, its weight shape)``; empty for ``affine``.
-    """
-
-    kind: DecoderKind
-    channels: tuple[int, ...]
-    rank: int = 0
-    alpha: float = 0.0
-    targets: tuple[tuple[int, int, tuple[int, ...]], ...] = ()
-
-    def __post_init__(self) -> None:
-        if self.kind not in DECODER_KINDS:
-            raise ValueError(f"decoder kind={self.kind!r}; use one of {list(DECODER_KINDS)}")
-        if not self.channels or not all(type(c) is int and c >= 1 for c in self.channels):
-            raise ValueError(f"decoder channels={self.channels!r}; expected one int >= 1 per stage")
-        if self.kind == "lora":
-            if isinstance(self.rank, bool) or not isinstance(self.rank, int) or self.rank < 1:
-                raise ValueError(f"decoder rank={self.rank!r}; expected an int >= 1 (e.g. 4)")
-            if not self.targets:
-                raise ValueError("a lora decoder adapter needs at least one Conv2d or Linear in its stages")
-        targets = tuple((int(s), int(k), tuple(int(d) for d in shape)) for s, k, shape in self.targets)
-        object.__setattr__(self, "channels", tuple(self.channels))
-        object.__setattr__(self, "targets", targets)
-        object.__setattr__(self, "alpha", float(self.alpha))
-
-    @property
-    def num_parameters(self) -> int:
-        """Trainable parameters: ``2 sum(C)`` (affine) or ``r (in k_h k_w + out)`` per LoRA layer."""
-        if self.kind == "affine":
-            return 2 * sum(self.channels)
-        total = 0
-        for _, _, shape in self.targets:
-            out, fan_in = shape[0], int(torch.Size(shape[1:]).numel())
-            total += self.rank * (fan_in + out)
-        return total
-
-    def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(self)
-        out["channels"] = list(self.channels)
-        out["targets"] = [[s, k, list(shape)] for s, k, shape in self.targets]
-        return out
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> DecoderConfig:
-        """Build from `to_dict` output, rejecting unknown keys.
-
-        >>> c = DecoderConfig("affine", (4, 2))
-        >>> DecoderConfig.from_dict(c.to_dict()) == c
-        True
-        """
-        return strict_from_dict(cls, data, what="decoder-adapter configs", tuples=("channels", "targets"))
-
-
-def decoder_shapes(cfg: DecoderConfig) -> dict[str, tuple[int, ...]]:
-    """The tensor shapes a decoder adapter stores, by key (``affine``, ``lora.<i>.A``, ``lora.<i>.B``).
-
-    >>> decoder_shapes(DecoderConfig("lora", (8,), 2, 2.0, ((0, 0, (8, 3, 3, 3)),)))
-    {'lora.0.A': (2, 3, 3, 3), 'lora.0.B': (8, 2, 1, 1)}
-    """
-    if cfg.kind == "affine":
-        return {"affine": (2, sum(cfg.channels))}
-    out: dict[str, tuple[int, ...]] = {}
-    for i, (_, _, shape) in enumerate(cfg.targets):
-        if len(shape) == 4:  # Conv2d (out, in, kh, kw): PEFT's A is a conv of the same kernel, B a 1x1 conv
-            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, *shape[1:]), (shape[0], cfg.rank, 1, 1)
-        else:  # Linear (out, in)
-            out[f"lora.{i}.A"], out[f"lora.{i}.B"] = (cfg.rank, shape[1]), (shape[0], cfg.rank)
-    return out
-
-
-def stage_channels(stage: nn.Module) -> int:
-    """Output channels of a stage: its own width if it is a Conv/Linear, else its last such layer's.
-
-    >>> stage_channels(nn.Sequential(nn.Conv2d(3, 8, 1), nn.ReLU(), nn.Conv2d(8, 5, 1)))
-    5
-    """
-    for module in reversed([stage, *stage.modules()] if isinstance(stage, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear))
-                           else list(stage.modules())):
-        if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
-            return module.out_channels
-        if isinstance(module, nn.Linear):
-            return module.out_features
-    raise ValueError(
-        f"cannot tell the output channels of decoder stage {type(stage).__name__}: it has no Conv2d, "
-        "ConvTranspose2d or Linear; pass decoder_channels= with one int per stage"
-    )
-
-
-def lora_targets(stages: Sequence[nn.Module]) -> list[tuple[int, int, nn.Module]]:
-    """``(stage index, position among the stage's Conv2d/Linear layers, layer)`` for every LoRA target.
-
-    A layer shared by two stages is listed once, under the first.
-    """
-    seen: set[int] = set()
-    out: list[tuple[int, int, nn.Module]] = []
-    for s, stage in enumerate(stages):
-        layers = [m for m in stage.modules() if isinstance(m, _LORA_TYPES)]
-        for k, layer in enumerate(layers):
-            if id(layer) not in seen:
-                seen.add(id(layer))
-                out.append((s, k, layer))
-    return out
-
-
-def _weight_shape(layer: nn.Module) -> tuple[int, ...]:
-    weight = layer.weight
-    if not isinstance(weight, torch.Tensor):
-        raise TypeError(f"{type(layer).__name__} has no weight tensor; it cannot take LoRA")
-    return tuple(weight.shape)
 
 
 class StageForward:
@@ -246,7 +94,7 @@ class DecoderAdapters(nn.Module):
         if kind == "affine":
             return DecoderConfig("affine", self.channels)
         _require_peft()
-        targets = tuple((s, k, _weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
+        targets = tuple((s, k, weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
         if not targets:
             raise ValueError("decoder_kind='lora': the decoder stages hold no Conv2d or Linear layer; use 'affine'")
         return DecoderConfig("lora", self.channels, rank, float(rank if alpha is None else alpha), targets)
@@ -260,7 +108,7 @@ class DecoderAdapters(nn.Module):
                 "the model it was trained for"
             )
         if cfg.kind == "lora":
-            here = tuple((s, k, _weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
+            here = tuple((s, k, weight_shape(layer)) for s, k, layer in lora_targets(self._stages))
             if here != cfg.targets:
                 raise ValueError(f"{what}: its LoRA layers {list(cfg.targets)} do not match this decoder's {list(here)}")
 
