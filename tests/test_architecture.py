@@ -16,7 +16,7 @@ PACKAGE = ROOT / "tokenadapt"
 
 # Arrows point down this list: a module may import its own layer or the layers above it.
 LAYERS = [
-    ("core", ["_version", "_atomic", "_dataclass", "config", "io", "patch", "backends.registry", "tokens", "attach",
+    ("core", ["_version", "_atomic", "_dataclass", "config", "decoder", "io", "patch", "backends.registry", "tokens", "attach",
               "runtime"]),
     ("backends", ["backends"]),
     ("fisheye", ["fisheye"]),

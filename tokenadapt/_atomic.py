@@ -84,7 +84,7 @@ def sweep_stale(path: str | os.PathLike[str]) -> list[Path]:
     """
     target = Path(path)
     prefix = f".{target.name}."
-    removed = []
+    removed: list[Path] = []
     try:
         siblings = [p for p in target.parent.iterdir() if p.name.startswith(prefix) and p.name.endswith(".tmp")]
     except OSError:  # no folder (yet), or unreadable: nothing to sweep

@@ -293,7 +293,10 @@ def _train(args: argparse.Namespace) -> int:
         summary = {"steps": result.steps, "tokens": str(result.tokens_path or ""),
                    "model": str(result.model_path or ""), "interrupted": result.interrupted,
                    "skipped_images": len(getattr(data, "skipped", ())), "trained_sha256": _trained_digest(adapter, cfg)}
-        if rank == 0:  # one summary on the console; the other ranks leave theirs beside the run
+        if rank == 0:
+            from tokenadapt.recipe.artifacts import trained_summary
+
+            summary.update(trained_summary(Path(args.out)))  # parameter counts and the file's size  # one summary on the console; the other ranks leave theirs beside the run
             print(json.dumps(summary))
         else:
             from tokenadapt.recipe.files import save_json

@@ -35,7 +35,7 @@ def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iter
             f"cannot load {str(path)!r}: the model already carries calibration tokens; call "
             "tokens.remove() first, or evaluate the attached tokens without passing token files"
         )
-    tokens = load_calibration_tokens(adapter.model, path, blocks=adapter.blocks)
+    tokens = load_calibration_tokens(adapter.model, path, blocks=adapter.blocks, decoder=adapter.decoder_stages() or None)
     try:
         yield tokens
     finally:
