@@ -125,6 +125,20 @@ def _tokens(model: nn.Module, m: int) -> Trainable:
     return Trainable(tokens.parameters_of("fisheye"), on, tokens.disabled, True)
 
 
+def _switchable_decoder(model: nn.Module, kind: str, with_tokens: bool, m: int = 8) -> Trainable:
+    """A decoder adapter owned by a token set (`tokenadapt.decoder`): on with the set, off with it."""
+    tokens = add_calibration_tokens(model, m=m, name="fisheye", generator=torch.Generator().manual_seed(0),
+                                    decoder=[*model.fusion, model.head], decoder_kind=kind, decoder_rank=4,
+                                    with_tokens=with_tokens)
+
+    @contextlib.contextmanager
+    def on() -> Iterator[None]:
+        tokens.use("fisheye")
+        yield
+
+    return Trainable(tokens.parameters_of("fisheye"), on, tokens.disabled, True)
+
+
 def _lora(model: nn.Module, rank: int) -> Trainable:
     from peft import LoraConfig, inject_adapter_in_model
     from peft.tuners.tuners_utils import BaseTunerLayer
@@ -173,6 +187,9 @@ ADAPTERS: dict[str, tuple[str, Callable[[nn.Module], Trainable]]] = {
     "tokens m=32": ("tokens", lambda m: _tokens(m, 32)),
     "LoRA r=1 (attn)": ("lora", lambda m: _lora(m, 1)),
     "LoRA r=8 (attn)": ("lora", lambda m: _lora(m, 8)),
+    "decoder affine (switchable)": ("tokens", lambda m: _switchable_decoder(m, "affine", False)),
+    "decoder LoRA r=4 (switchable)": ("lora", lambda m: _switchable_decoder(m, "lora", False)),
+    "tokens m=8 + decoder affine (switchable)": ("tokens", lambda m: _switchable_decoder(m, "affine", True)),
     "decoder+head (encoder frozen)": ("decoder", lambda m: _in_place(m, True)),
     "tokens m=8 + decoder+head": ("decoder", lambda m: _tokens_and_decoder(m, 8)),
     "full fine-tuning": ("finetune", lambda m: _in_place(m, False)),
@@ -187,6 +204,8 @@ RECIPES: dict[str, dict[str, Any]] = {
     # a 100-degree source is too wide for the paper's k1..k4 range: the FOV sampler draws its lenses
     "recipe + raydist + tilt + wide source 100": {"loss_depth": "raydist", "axis_tilt": (30.0, 80.0), "source_fov": 100.0,
                                                   "camera_kind": "fov", "fov_range": (120.0, 200.0)},
+    "recipe + raydist + tilt + decoder affine": {"loss_depth": "raydist", "axis_tilt": (30.0, 80.0),
+                                                 "adapt": "tokens+decoder", "decoder_kind": "affine"},
     "recipe full fine-tuning": {"method": "finetune"},
 }
 

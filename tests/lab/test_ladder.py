@@ -14,11 +14,13 @@ def test_rows_of_every_kind_run_and_switch_off_where_they_can():
     sets = make_sets(cfg)
     assert sorted(sets.tests) == ["room/kb-160", "room/perspective"]
     rows = ["base", "oracle: tokens m=8", "oracle: LoRA r=1 (attn)", "oracle: decoder+head (encoder frozen)",
-            "recipe + raydist + axis tilt 30-80", "rectify f -5%"]
+            "oracle: decoder affine (switchable)", "recipe + raydist + axis tilt 30-80",
+            "recipe + raydist + tilt + decoder affine", "rectify f -5%"]
     results = {row: run_row(row, model, sets, cfg) for row in rows}
     persp = results["base"]["tests"]["room/perspective"]["abs_rel"]
     # switchable rows give the base model's perspective numbers exactly (the adapter is off there)
-    for row in ("oracle: tokens m=8", "oracle: LoRA r=1 (attn)", "recipe + raydist + axis tilt 30-80"):
+    for row in ("oracle: tokens m=8", "oracle: LoRA r=1 (attn)", "recipe + raydist + axis tilt 30-80",
+                "oracle: decoder affine (switchable)", "recipe + raydist + tilt + decoder affine"):
         assert results[row]["switchable"] and results[row]["tests"]["room/perspective"]["abs_rel"] == persp, row
     assert not results["oracle: decoder+head (encoder frozen)"]["switchable"]
     assert results["oracle: tokens m=8"]["trained_parameters"] == 2 * 8 * 48
