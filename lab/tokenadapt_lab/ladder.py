@@ -114,15 +114,21 @@ class Trainable:
     switchable: bool
 
 
-def _tokens(model: nn.Module, m: int) -> Trainable:
-    tokens = add_calibration_tokens(model, m=m, name="fisheye", generator=torch.Generator().manual_seed(0))
+def _using(tokens: Any) -> Callable[[], contextlib.AbstractContextManager[None]]:
+    """A context factory that selects the row's set ("fisheye") for the fisheye test sets."""
 
     @contextlib.contextmanager
     def on() -> Iterator[None]:
         tokens.use("fisheye")
         yield
 
-    return Trainable(tokens.parameters_of("fisheye"), on, tokens.disabled, True)
+    return on
+
+
+def _tokens(model: nn.Module, m: int) -> Trainable:
+    tokens = add_calibration_tokens(model, m=m, name="fisheye", generator=torch.Generator().manual_seed(0))
+
+    return Trainable(tokens.parameters_of("fisheye"), _using(tokens), tokens.disabled, True)
 
 
 def _switchable_decoder(model: nn.Module, kind: str, with_tokens: bool, m: int = 8) -> Trainable:
@@ -131,12 +137,7 @@ def _switchable_decoder(model: nn.Module, kind: str, with_tokens: bool, m: int =
                                     decoder=[*model.fusion, model.head], decoder_kind=kind, decoder_rank=4,
                                     with_tokens=with_tokens)
 
-    @contextlib.contextmanager
-    def on() -> Iterator[None]:
-        tokens.use("fisheye")
-        yield
-
-    return Trainable(tokens.parameters_of("fisheye"), on, tokens.disabled, True)
+    return Trainable(tokens.parameters_of("fisheye"), _using(tokens), tokens.disabled, True)
 
 
 def _lora(model: nn.Module, rank: int) -> Trainable:
@@ -318,12 +319,7 @@ def _recipe_row(row: str, model: nn.Module, adapter: Any, sets: Sets, cfg: Ladde
         n = sum(p.numel() for p in model.parameters())
         return tests, {"trained_parameters": n, "switchable": False}
 
-    @contextlib.contextmanager
-    def on() -> Iterator[None]:
-        tokens.use("fisheye")
-        yield
-
-    tests = _score_all(adapter, sets, cfg, on, tokens.disabled)
+    tests = _score_all(adapter, sets, cfg, _using(tokens), tokens.disabled)
     return tests, {"trained_parameters": tokens.num_parameters(), "switchable": True}
 
 

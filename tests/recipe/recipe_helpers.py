@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -53,3 +54,10 @@ def write_dataset(root: Path, *, n: int = 2, size: tuple[int, int] = (28, 42), m
     if meta is not None:
         (root / "dataset.json").write_text(json.dumps(meta))
     return depths
+
+
+def free_port() -> int:
+    """A free TCP port on the loopback interface (for the DDP tests' rendezvous)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

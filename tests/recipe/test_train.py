@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 
 import pytest
 import timm
 import torch
 import torch.multiprocessing as mp
+from recipe_helpers import free_port
 from torch import nn
 from torch.utils.data import TensorDataset
 
@@ -176,12 +176,6 @@ def test_finetune_baseline_moves_weights_and_keeps_teacher(tmp_path):
     assert any(not torch.equal(before[k], v) for k, v in adapter.model.state_dict().items())
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ddp_worker(rank, world, port, out_dir):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
@@ -197,7 +191,7 @@ def _ddp_worker(rank, world, port, out_dir):
 
 
 def test_two_process_ddp_keeps_tokens_identical(tmp_path):
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     assert torch.equal(rank0, rank1)

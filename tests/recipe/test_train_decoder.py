@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 
 import pytest
 import torch
 import torch.multiprocessing as mp
-from recipe_helpers import tiny_depth_anything, write_dataset
+from recipe_helpers import free_port, tiny_depth_anything, write_dataset
 from torch.utils.data import Dataset
 
 import tokenadapt as ta
@@ -84,12 +83,6 @@ def test_options_are_validated(tmp_path):
         train_tokens(no_decoder, _Images(), tmp_path, _cfg(adapt="decoder"), progress=False)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ddp_worker(rank, world, port, out_dir):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
@@ -105,7 +98,7 @@ def _ddp_worker(rank, world, port, out_dir):
 
 def test_two_process_ddp_keeps_the_decoder_adapter_identical(tmp_path):
     # Each rank trains on its own shard: only the all-reduce keeps the ranks' adapters equal.
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     rank0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     assert len(rank0) > 1 and all(torch.equal(a, b) for a, b in zip(rank0, rank1, strict=True))
