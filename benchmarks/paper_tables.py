@@ -12,7 +12,13 @@ Every variant trains on perspective renders only and is tested on held-out ray-c
 
 Writes a Markdown report (default ``benchmarks/RESULTS_paper.md``) and the raw numbers as JSON.
 
-Run: python benchmarks/paper_tables.py [--seeds 0 1 2] [--steps 300] [--out benchmarks/RESULTS_paper.md]
+Metrics follow the library's protocol (`tokenadapt.recipe.score_batch`): fisheye sets compare ray
+distance, aligned by scale and shift in inverse ray distance, and are also binned by angle from the
+axis; perspective sets compare z-depth. The old whole-frame z-disparity protocol (unsound past
+~120°, issue 10) stays as a labelled "legacy" column of Table 1 only.
+
+Run: python benchmarks/paper_tables.py [--seeds 0 1 2] [--steps 300] [--weights W] [--out benchmarks/RESULTS_paper.md]
+(results are written after every variant; re-running with the same --out skips variants already there)
 """
 
 import argparse
@@ -60,6 +66,16 @@ def cell(raw: dict, variant: str, test: str, metric: str) -> str:
     return fmt([seed_result[variant][test][metric] for seed_result in raw.values()])
 
 
+def binned(raw: dict, variant: str, test: str) -> str:
+    """Mean AbsRel over seeds per angle bin, "a / b / c / d"."""
+    out = []
+    for b in ("0-30", "30-60", "60-90", ">90"):
+        values = [r[variant][test].get("bins", {}).get(b, {}).get("abs_rel", float("nan")) for r in raw.values()]
+        values = [v for v in values if math.isfinite(v)]
+        out.append(f"{statistics.fmean(values):.3f}" if values else "-")
+    return " / ".join(out)
+
+
 def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
     """Share of the fisheye gap (AbsRel fisheye - AbsRel perspective) that a variant closes."""
     shares = []
@@ -86,21 +102,31 @@ def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
         f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
         f"{cfg.source_fov}°); {cfg.test_images} held-out renders per family and camera; {cfg.steps} steps at batch "
         f"{cfg.batch_size}; tokens Adam lr {cfg.lr}, fine-tuning lr {cfg.finetune_lr}. Metrics: AbsRel / δ1 after "
-        "per-image scale-and-shift alignment in disparity space, z-depth ground truth, cap "
-        f"{cfg.depth_cap} m. Test cameras: `kb-paper` = Kannala-Brandt drawn like the training warps; "
+        "per-image scale-and-shift alignment by the library's protocol (fisheye: ray distance, aligned in inverse "
+        "ray distance; perspective: z-depth, aligned in disparity), cap "
+        f"{cfg.depth_cap} m; `legacy` = the old whole-frame z-disparity protocol, kept for comparison only. Test cameras: `kb-paper` = Kannala-Brandt drawn like the training warps; "
         "`kb-120`/`kb-160` = equidistant 120°/160°; `unified-150` = Mei model, 150°. All test images are ray-cast.",
         "",
         "## Table 1: base vs +tokens (one token set for rooms and streets)",
         "",
-        "| test set | base AbsRel | +tokens AbsRel | base δ1 | +tokens δ1 | gap closed |",
-        "|---|---|---|---|---|---|",
+        "| test set | base AbsRel | +tokens AbsRel | base RMSE | +tokens RMSE | base δ1 | +tokens δ1 | gap closed | "
+        "legacy base AbsRel | legacy +tokens AbsRel |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for family in ("room", "street"):
         for kind in ["perspective"] + FISHEYE:
             t = f"{family}/{kind}"
             closed = gap_closed(raw, "tokens", family, kind) if kind != "perspective" else "(tokens off)"
             lines.append(f"| {t} | {cell(raw, 'base', t, 'abs_rel')} | {cell(raw, 'tokens', t, 'abs_rel')} | "
-                         f"{cell(raw, 'base', t, 'delta1')} | {cell(raw, 'tokens', t, 'delta1')} | {closed} |")
+                         f"{cell(raw, 'base', t, 'rmse')} | {cell(raw, 'tokens', t, 'rmse')} | "
+                         f"{cell(raw, 'base', t, 'delta1')} | {cell(raw, 'tokens', t, 'delta1')} | {closed} | "
+                         f"{cell(raw, 'base', t, 'legacy_abs_rel')} | {cell(raw, 'tokens', t, 'legacy_abs_rel')} |")
+    lines += ["", "By angle from the axis (AbsRel, 0-30° / 30-60° / 60-90° / >90°; \"-\" where a lens has no pixel there):", "",
+              "| test set | base | +tokens | finetune |", "|---|---|---|---|"]
+    for family in ("room", "street"):
+        for kind in ("kb-160", "unified-150"):
+            t = f"{family}/{kind}"
+            lines.append(f"| {t} | " + " | ".join(binned(raw, v, t) for v in ("base", "tokens", "finetune")) + " |")
     lines += ["", "## Table 2: full fine-tuning vs tokens (and rectify)", "",
               "| test set | tokens AbsRel | finetune AbsRel | rectify AbsRel (px covered) | tokens gap closed | finetune gap closed |",
               "|---|---|---|---|---|---|"]
@@ -145,30 +171,33 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--merge", default=None, help="JSON of an earlier run to add these variants to")
     parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
+    parser.add_argument("--weights", default=None, help="sandbox weights (default: the shipped model)")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the --out JSON, run nothing")
     args = parser.parse_args()
     if args.report_only:
         raw = json.loads(Path(args.out).with_suffix(".json").read_text())
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-        Path(args.out).write_text(report(raw, args, cfg, float("nan"), ex.parameter_share(load_sandbox_model(), cfg)))
+        Path(args.out).write_text(report(raw, args, cfg, float("nan"), ex.parameter_share(load_sandbox_model(args.weights), cfg)))
         return
 
     started = time.perf_counter()
-    model = load_sandbox_model()
-    raw: dict[str, dict] = json.loads(Path(args.merge).read_text()) if args.merge else {}
+    model = load_sandbox_model(args.weights)
     json_path = Path(args.out).with_suffix(".json")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    resume = Path(args.merge) if args.merge else json_path
+    raw: dict[str, dict] = json.loads(resume.read_text()) if resume.is_file() else {}
     for seed in args.seeds:
         cfg = ex.ExperimentConfig(seed=seed, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
         torch.manual_seed(seed)
         train_set = ex.make_train_set(cfg)
         tests = ex.make_test_sets(cfg, kinds=["perspective"] + FISHEYE)
-        raw.setdefault(str(seed), {})
-        for name in args.variants:
+        done = raw.setdefault(str(seed), {})
+        for name in [v for v in args.variants if v not in done]:
             variant, overrides = VARIANTS[name]
             t0 = time.perf_counter()
             raw[str(seed)][name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-        json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
+            json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
     cfg = replace(cfg, seed=0)
     text = report(raw, args, cfg, time.perf_counter() - started, ex.parameter_share(model, cfg))
     Path(args.out).write_text(text)
