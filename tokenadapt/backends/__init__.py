@@ -4,7 +4,11 @@ from . import hf, timm  # noqa: F401  (registers the built-in backends)
 from .registry import (
     Backend,
     BlockSpec,
+    EncoderBlocks,
+    ExplicitBlocks,
     explicit_spec,
+    find_encoder,
+    record_blocks,
     register_backend,
     registered_backends,
     reject_tensor_args,
@@ -14,7 +18,11 @@ from .registry import (
 __all__ = [
     "Backend",
     "BlockSpec",
+    "EncoderBlocks",
+    "ExplicitBlocks",
     "explicit_spec",
+    "find_encoder",
+    "record_blocks",
     "register_backend",
     "registered_backends",
     "reject_tensor_args",

@@ -21,6 +21,10 @@ Notes per family:
 - SigLIP2: the per-sample padding mask is extended (the tokens attend to the
   valid patches and the tokens, and every patch attends to them); mixed-camera
   batches are refused, as the mask cannot be split by camera.
+- Depth Pro: one token set covers its encoders, stored in this layer order: the patch
+  encoder's layers, then the image encoder's, then the FOV encoder's (when the model has
+  one). The patch encoder runs every image as many overlapping tiles (a batch of tiles), so
+  its layers see the tokens once per tile.
 - BEiT / Data2Vec-vision: shared or per-layer relative-position bias gets zero
   rows and columns for the tokens. A user ``attention_mask`` given to
   `BeitModel` is folded into the bias by transformers; its token rows are zero
@@ -101,8 +105,16 @@ _LAYERS: dict[str, _Layer] = {
 _WINDOWED = {"SwinLayer", "Swinv2Layer", "DonutSwinLayer", "MaskFormerSwinLayer", "HieraLayer"}
 
 
+def _library_name(model: nn.Module) -> str | None:
+    """The name of the model's transformers class: its own, or the nearest base's for a user's subclass."""
+    for klass in type(model).__mro__:
+        if klass.__module__.startswith("transformers.models."):
+            return klass.__name__
+    return None
+
+
 def _is_hf(model: nn.Module) -> bool:
-    return type(model).__module__.startswith("transformers.")
+    return _library_name(model) is not None
 
 
 @functools.cache
@@ -198,10 +210,49 @@ def _layer_lists(model: nn.Module) -> list[tuple[str, nn.ModuleList]]:
     return found
 
 
+# Models with several encoders that one token set covers: the encoders, by a submodule name on
+# their path, in the order their layers are stored (token index i is the i-th layer of this order).
+_SEVERAL = {
+    "DepthProForDepthEstimation": ("patch_encoder", "image_encoder", "fov_encoder"),
+    "DepthProModel": ("patch_encoder", "image_encoder"),
+}
+
+
+def _patch_size(model: nn.Module) -> int | None:
+    config = getattr(model, "config", None)
+    for source in (config, getattr(config, "backbone_config", None)):
+        size = getattr(source, "patch_size", None)
+        if isinstance(size, int):
+            return size
+        if isinstance(size, (list, tuple)) and size and isinstance(size[0], int):
+            return int(size[0])
+    return None
+
+
+def _several(model: nn.Module, known: list[tuple[str, nn.ModuleList]], order: tuple[str, ...]) -> BlockSpec:
+    """One spec over the layers of several encoders, concatenated in `order`."""
+    name = _library_name(model)
+    ranked = []
+    for path, layers in known:
+        rank = [i for i, part in enumerate(order) if part in path.split(".")]
+        if not rank:
+            raise NotImplementedError(f"Hugging Face {name}: the layer list {path!r} belongs to no encoder of {list(order)}")
+        ranked.append((rank[0], path, layers))
+    ranked.sort()
+    dims = {path: infer_dim(tuple(layers)) for _, path, layers in ranked}
+    if len(set(dims.values())) > 1:
+        raise NotImplementedError(
+            f"Hugging Face {name}: its encoders have different widths {dims}; one token set needs one width. "
+            "Add a token set per encoder with blocks=[...] on each encoder instead"
+        )
+    items = tuple(layer for _, _, layers in ranked for layer in layers)
+    return BlockSpec(items, next(iter(dims.values())), "hf", _extend, _check_split)
+
+
 def _resolve(model: nn.Module) -> BlockSpec:
     # Find the ModuleList of transformer layers by their class, not by path:
     # paths move between transformers versions (ViTModel's `encoder.layer` became `layers`).
-    name = type(model).__name__
+    name = _library_name(model) or type(model).__name__
     if "TextModel" in name:
         raise NotImplementedError(
             f"Hugging Face {name} is a text encoder; calibration tokens adapt vision towers. "
@@ -211,7 +262,9 @@ def _resolve(model: nn.Module) -> BlockSpec:
     known = [(n, m) for n, m in lists if all(type(layer).__name__ in _LAYERS for layer in m)]
     if len(known) == 1:
         items = tuple(known[0][1])
-        return BlockSpec(items, infer_dim(items), "hf", _extend, _check_split)
+        return BlockSpec(items, infer_dim(items), "hf", _extend, _check_split, _patch_size(model))
+    if len(known) > 1 and name in _SEVERAL:
+        return _several(model, known, _SEVERAL[name])
     classes = sorted({type(layer).__name__ for _, m in lists for layer in m})
     windowed = sorted({type(module).__name__ for module in model.modules()} & _WINDOWED)
     if not known and windowed:

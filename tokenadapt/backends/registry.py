@@ -8,7 +8,7 @@ register a backend here.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -63,6 +63,8 @@ class BlockSpec:
             computes inside itself (a per-block bias, a returned attention map).
         check_split: raises if the block's extra arguments cannot be shared by
             the per-camera groups of a mixed batch.
+        patch_size: the encoder's patch size when the backend can read it (timm's
+            ``patch_embed``, a transformers ``config.patch_size``), else None.
     """
 
     blocks: tuple[nn.Module, ...]
@@ -70,6 +72,7 @@ class BlockSpec:
     family: str
     extend_args: ExtendArgs = reject_tensor_args
     check_split: Callable[[tuple[Any, ...], dict[str, Any], nn.Module], None] = reject_split
+    patch_size: int | None = None
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,7 @@ class Backend:
 
 
 _BACKENDS: dict[str, Backend] = {}
+HOOK = "calibration_token_blocks"  # a model's own answer to "where are your blocks?"
 
 
 def register_backend(backend: Backend) -> Backend:
@@ -118,7 +122,7 @@ def resolve_blocks(model: nn.Module) -> BlockSpec:
     Raises:
         TypeError: no backend claims the model.
     """
-    own = getattr(model, "calibration_token_blocks", None)
+    own = getattr(model, HOOK, None)
     if callable(own):
         spec = own()
         if not isinstance(spec, BlockSpec):
@@ -137,6 +141,78 @@ def resolve_blocks(model: nn.Module) -> BlockSpec:
         "Depth Anything and ZoeDepth models on them; see docs/SUPPORT.md). For your own architecture pass "
         "blocks=[...] (the transformer blocks in order) or register a Backend"
     )
+
+
+def find_encoder(model: nn.Module) -> tuple[nn.Module, BlockSpec] | None:
+    """The first of `model` and its submodules (in module order) whose blocks a backend (or
+    its own ``calibration_token_blocks()``) knows, with their `BlockSpec`; None if there is none.
+
+    A submodule a backend refuses (a Swin, a text tower) is skipped with its children.
+
+    >>> import timm
+    >>> class Wrapper(nn.Module):
+    ...     def __init__(self):
+    ...         super().__init__()
+    ...         self.head = nn.Linear(4, 1)
+    ...         self.encoder = timm.create_model("vit_tiny_patch16_224", pretrained=False, depth=2, img_size=32)
+    >>> module, spec = find_encoder(Wrapper())
+    >>> type(module).__name__, spec.family, len(spec.blocks), spec.patch_size
+    ('VisionTransformer', 'timm', 2, 16)
+    """
+    try:
+        return model, resolve_blocks(model)
+    except NotImplementedError:
+        return None  # a family the backend refuses: its children are its own parts
+    except TypeError:
+        pass  # no backend knows it: look inside
+    for child in model.children():
+        found = find_encoder(child)
+        if found is not None:
+            return found
+    return None
+
+
+class EncoderBlocks:
+    """A ``calibration_token_blocks()`` hook: the blocks are the ones a backend finds on ``encoder``.
+
+    `record_blocks` sets it on a model that wraps a known encoder (a timm ViT or Eva inside a
+    user's depth model), so the backend's spec, with its extensions (rotary tables, biases),
+    serves the whole model. A plain class, so the model still deep-copies and pickles.
+    """
+
+    def __init__(self, encoder: nn.Module) -> None:
+        self.encoder = encoder
+
+    def __call__(self) -> BlockSpec:
+        return resolve_blocks(self.encoder)
+
+
+class ExplicitBlocks:
+    """A ``calibration_token_blocks()`` hook for blocks no backend knows: `explicit_spec` of them."""
+
+    def __init__(self, blocks: Sequence[nn.Module], dim: int | None = None) -> None:
+        self.blocks = tuple(blocks)
+        self.dim = dim
+
+    def __call__(self) -> BlockSpec:
+        return explicit_spec(self.blocks, self.dim)
+
+
+def record_blocks(model: nn.Module, hook: EncoderBlocks | ExplicitBlocks) -> None:
+    """Tell `model` where its blocks are: ``resolve_blocks(model)`` then calls `hook`, so
+    ``add_calibration_tokens(model)`` and ``load_calibration_tokens(model, path)`` need no ``blocks=``.
+
+    Raises:
+        ValueError: the model's class defines its own ``calibration_token_blocks``; it already
+            says where its blocks are.
+    """
+    own = getattr(type(model), HOOK, None)
+    if own is not None:
+        raise ValueError(
+            f"{type(model).__name__} defines its own {HOOK}(); it already says where its blocks are, "
+            "so pass no blocks= for it"
+        )
+    object.__setattr__(model, HOOK, hook)
 
 
 def infer_dim(blocks: tuple[nn.Module, ...]) -> int:

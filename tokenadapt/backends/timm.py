@@ -77,8 +77,16 @@ _RELPOS = {
 _WINDOWED = {"SwinTransformer", "SwinTransformerV2", "SwinTransformerV2Cr", "Hiera", "MaxxVit", "MvitV2"}
 
 
+def _library_name(model: nn.Module) -> str | None:
+    """The name of the model's timm class: its own, or the nearest base's for a user's subclass."""
+    for klass in type(model).__mro__:
+        if klass.__module__.startswith("timm."):
+            return klass.__name__
+    return None
+
+
 def _is_timm(model: nn.Module) -> bool:
-    return type(model).__module__.startswith("timm.")
+    return _library_name(model) is not None
 
 
 def _extend_rope(args: tuple[Any, ...], kwargs: dict[str, Any], m: int, block: nn.Module) -> tuple[tuple[Any, ...], dict[str, Any]]:
@@ -106,7 +114,7 @@ def _check_rope_split(args: tuple[Any, ...], kwargs: dict[str, Any], block: nn.M
 
 
 def _resolve(model: nn.Module) -> BlockSpec:
-    name = type(model).__name__
+    name = _library_name(model) or type(model).__name__
     if name in _WINDOWED:
         raise NotImplementedError(
             f"timm {name} has windowed or pooled attention over the patch grid; a calibration token has no "
@@ -121,12 +129,14 @@ def _resolve(model: nn.Module) -> BlockSpec:
         )
     items = tuple(blocks)
     dim = int(getattr(model, "embed_dim", 0)) or infer_dim(items)
+    patch = getattr(getattr(model, "patch_embed", None), "patch_size", None)
+    patch_size = int(patch[0]) if isinstance(patch, (tuple, list)) else None
     if name in _ROPE:
-        return BlockSpec(items, dim, "timm", _extend_rope, _check_rope_split)
+        return BlockSpec(items, dim, "timm", _extend_rope, _check_rope_split, patch_size)
     if name in _RELPOS:
         rule = _RELPOS[name]
-        return BlockSpec(items, dim, "timm", rule.extend, rule.check_split)
-    return BlockSpec(items, dim, "timm")
+        return BlockSpec(items, dim, "timm", rule.extend, rule.check_split, patch_size)
+    return BlockSpec(items, dim, "timm", patch_size=patch_size)
 
 
 TIMM_BACKEND = register_backend(Backend("timm", _is_timm, _resolve))

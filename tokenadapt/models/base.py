@@ -3,10 +3,14 @@
 A :class:`DepthAdapter` hides what differs between depth models behind one call: images in
 ``[0, 1]`` of shape ``(B, 3, H, W)`` go in, the model's native prediction ``(B, H, W)`` comes out
 (relative disparity for Depth Anything and MiDaS, metric depth for metric models). It also says
-where the encoder's transformer blocks are (``adapter.blocks``, what
-``tokenadapt.add_calibration_tokens(model, blocks=...)`` takes), where its decoder is
+where its decoder is
 (``adapter.decoder_stages()``, what ``add_calibration_tokens(model, decoder=..., decoder_kind=...)``
 takes), the patch size, and the input normalization.
+
+Where the encoder's transformer blocks are is not the adapter's business: the backends
+(`tokenadapt.backends`) find them on ``adapter.model``, so ``add_calibration_tokens(adapter.model)``
+and ``load_calibration_tokens(adapter.model, path)`` take no ``blocks=``, and token files record
+the backend that found them. ``adapter.blocks`` shows what they found.
 
 Supporting another depth model is one small class::
 
@@ -14,12 +18,11 @@ Supporting another depth model is one small class::
     class UniDepthAdapter(DepthAdapter):
         output_kind = "depth"
 
-        @property
-        def blocks(self):
-            return list(self.model.pixel_encoder.blocks)
-
         def forward_normalized(self, pixel_values):  # (B, 3, H, W) -> (B, h, w)
             return self.model.infer(pixel_values)["depth"][:, 0]
+
+(for a model whose blocks no backend knows, give the model a ``calibration_token_blocks()``
+method returning a `tokenadapt.BlockSpec`, or use `GenericAdapter` with ``blocks=``).
 
 Finding the adapter for a model is `tokenadapt.models.lookup` (it imports the built-in
 adapters, which import this module). The registry is keyed by the model's class name (walking its MRO, so subclasses match) rather than
@@ -36,6 +39,8 @@ from typing import Any, Literal, TypeVar
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from tokenadapt.backends import resolve_blocks
 
 OutputKind = Literal["disparity", "depth"]
 OUTPUT_KINDS: tuple[str, ...] = ("disparity", "depth")
@@ -74,8 +79,7 @@ def nearest_valid_sizes(size: int, multiple: int) -> tuple[int, int]:
 class DepthAdapter(ABC):
     """One depth model behind one interface: ``adapter(images) -> (B, H, W)``.
 
-    Subclasses set ``output_kind`` (or pass it) and implement :attr:`blocks` and
-    :meth:`forward_normalized`. Calling the adapter keeps the autograd graph (the trainer
+    Subclasses set ``output_kind`` (or pass it) and implement :meth:`forward_normalized`. Calling the adapter keeps the autograd graph (the trainer
     backpropagates through it into calibration tokens); wrap it in ``torch.no_grad()`` to infer.
 
     Args:
@@ -115,9 +119,10 @@ class DepthAdapter(ABC):
 
     # -- what a subclass provides ------------------------------------------------------------
     @property
-    @abstractmethod
     def blocks(self) -> list[nn.Module]:
-        """The encoder's transformer blocks, in order (what calibration tokens attach to)."""
+        """The encoder's transformer blocks, in order, as the backends find them on ``self.model``
+        (what ``add_calibration_tokens(self.model)`` attaches to)."""
+        return list(resolve_blocks(self.model).blocks)
 
     @abstractmethod
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:

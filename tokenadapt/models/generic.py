@@ -1,16 +1,24 @@
-"""An adapter for your own depth model: give it a forward function and the encoder's blocks.
+"""An adapter for your own depth model: give it a forward function, and the encoder's blocks if
+no backend knows them.
 
-For a timm Vision Transformer encoder the blocks and patch size are found on their own
-(``model.blocks``, ``model.patch_embed.patch_size``); otherwise pass them.
+The backends find the blocks (`tokenadapt.backends.find_encoder`): on the model itself, or on
+the first submodule they know (a timm ViT / Eva / Beit, a transformers ViT-like encoder), with
+that family's extensions (rotary tables, relative-position biases). The adapter records the
+answer on the model (its ``calibration_token_blocks`` hook, `tokenadapt.backends.record_blocks`),
+so ``add_calibration_tokens(adapter.model)`` and ``load_calibration_tokens(adapter.model, path)``
+find the same blocks without ``blocks=``. Blocks no backend knows are passed as ``blocks=`` and
+recorded as family ``explicit``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from torch import nn
 
+from tokenadapt.backends import BlockSpec, EncoderBlocks, ExplicitBlocks, find_encoder, record_blocks
 from tokenadapt.models.base import IMAGENET_MEAN, IMAGENET_STD, DepthAdapter, OutputKind
 
 __all__ = ["GenericAdapter"]
@@ -22,14 +30,27 @@ def _call_model(model: nn.Module, pixel_values: torch.Tensor) -> torch.Tensor:
     return model(pixel_values)
 
 
-def _find_encoder(model: nn.Module) -> nn.Module | None:
-    # The model itself, or a child, that carries timm's ViT layout (blocks + patch_embed).
-    for module in (model, *model.children()):
-        if isinstance(getattr(module, "blocks", None), nn.Sequential | nn.ModuleList) and hasattr(
-            module, "patch_embed"
-        ):
-            return module
-    return None
+def _where(model: nn.Module, blocks: Sequence[nn.Module] | None) -> tuple[BlockSpec | None, Any]:
+    """The spec of the model's blocks (None: blocks no backend knows, or none found) and the hook
+    to record on the model (None: it needs none)."""
+    found = find_encoder(model)
+    if blocks is None:
+        if found is None:
+            return None, None
+        encoder, spec = found
+        return spec, None if encoder is model else EncoderBlocks(encoder)
+    blocks = list(blocks)
+    if not all(isinstance(b, nn.Module) for b in blocks):
+        raise TypeError("blocks must be a sequence of torch.nn.Module, one per transformer block")
+    if found is not None and tuple(blocks) == found[1].blocks:
+        encoder, spec = found
+        return spec, None if encoder is model else EncoderBlocks(encoder)
+    if found is not None and {id(b) for b in blocks} < {id(b) for b in found[1].blocks}:
+        raise ValueError(
+            f"blocks= lists {len(blocks)} of the {len(found[1].blocks)} blocks the {found[1].family} backend finds on "
+            f"{type(found[0]).__name__}; pass all of them (or no blocks=) and choose with layers= when adding tokens"
+        )
+    return None, ExplicitBlocks(blocks) if blocks else None
 
 
 class GenericAdapter(DepthAdapter):
@@ -40,9 +61,10 @@ class GenericAdapter(DepthAdapter):
         forward: a function ``(model, normalized images (B, 3, H, W)) -> depth``; ``None`` calls
             ``model(pixel_values)``. Use a module-level function (not a lambda) to keep the adapter
             picklable.
-        blocks: the encoder's transformer blocks in order; ``None`` finds a timm ViT's
-            ``blocks`` on the model or one of its children.
-        patch_size: the encoder's patch size; ``None`` reads timm's ``patch_embed.patch_size``.
+        blocks: the encoder's transformer blocks in order, for models no backend knows; ``None``:
+            the blocks a backend finds on the model or the first submodule it knows.
+        patch_size: the encoder's patch size; ``None`` takes the one the backend reads (timm's
+            ``patch_embed``, a transformers ``config.patch_size``).
         mean: per-channel input mean.
         std: per-channel input standard deviation.
         output_kind: ``"disparity"`` or ``"depth"``.
@@ -79,31 +101,30 @@ class GenericAdapter(DepthAdapter):
         output_kind: OutputKind = "disparity",
         decoder: Sequence[nn.Module] | None = None,
     ) -> None:
-        encoder = _find_encoder(model) if isinstance(model, nn.Module) else None
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        spec, hook = _where(model, blocks)
         if patch_size is None:
-            if encoder is None:
+            patch_size = spec.patch_size if spec is not None else None
+            if patch_size is None:
                 raise ValueError(
-                    f"patch_size is needed for {type(model).__name__}: no timm patch_embed was found; "
+                    f"patch_size is needed for {type(model).__name__}: no backend reads a patch size off it; "
                     "pass patch_size=<int>"
                 )
-            patch_size = int(encoder.patch_embed.patch_size[0])
+        if blocks is None and spec is None:
+            raise ValueError(
+                f"blocks is needed for {type(model).__name__}: no backend knows the model or any of its submodules "
+                "(timm ViT/Eva/Beit, transformers ViT-like encoders); pass blocks=list_of_transformer_blocks"
+            )
         super().__init__(model, patch_size=patch_size, mean=mean, std=std, output_kind=output_kind)
-        if blocks is None:
-            if encoder is None:
-                raise ValueError(
-                    f"blocks is needed for {type(model).__name__}: no timm ViT `blocks` was found on the "
-                    "model or its children; pass blocks=list_of_transformer_blocks"
-                )
-            blocks = list(encoder.blocks)
-        blocks = list(blocks)
-        if not all(isinstance(b, nn.Module) for b in blocks):
-            raise TypeError("blocks must be a sequence of torch.nn.Module, one per transformer block")
         if forward is not None and not callable(forward):
             raise TypeError(f"forward must be callable (model, pixel_values) -> depth, got {forward!r}")
         decoder = list(decoder) if decoder is not None else []
         if not all(isinstance(m, nn.Module) for m in decoder):
             raise TypeError("decoder must be a sequence of torch.nn.Module, one per decoder stage, in the order they run")
-        self._blocks = blocks
+        if hook is not None:  # last: a failed call changes nothing
+            record_blocks(model, hook)
+        self._blocks = list(spec.blocks) if spec is not None else list(blocks or [])
         self._decoder = decoder
         self._forward = forward or _call_model
 

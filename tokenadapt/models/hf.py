@@ -1,4 +1,5 @@
-"""Adapters for Hugging Face depth models: Depth Anything (V1, V2, relative and metric) and DPT/MiDaS.
+"""Adapters for the Hugging Face depth models on a DPT-style neck: Depth Anything (V1, V2, relative
+and metric), Prompt Depth Anything, DPT/MiDaS (ViT, hybrid, DINOv2 and BEiT backbones) and ZoeDepth.
 
 Nothing here imports ``transformers`` at import time: the adapters only read a model's ``config``
 and submodules; `tokenadapt.models.load_depth_model` imports it when called.
@@ -6,7 +7,21 @@ and submodules; `tokenadapt.models.load_depth_model` imports it when called.
 DPT (MiDaS v3 DPT-Large and DPT-Hybrid) runs its encoder block by block instead of through
 ``DPTForDepthEstimation.forward``, which only reshapes square token grids and, for the hybrid,
 refuses any size but ``config.image_size``. The result is identical at those sizes (tested) and
-also defined for rectangular images such as 462x616.
+also defined for rectangular images such as 462x616. DPT on a ``backbone_config`` backbone
+(DINOv2; BEiT, the MiDaS v3.1 BEiT-L layout) runs through its own forward.
+
+Prompt Depth Anything takes an optional low-resolution prompt depth (e.g. from a phone's LiDAR).
+The recipe feeds it none: teacher and student both run image-only, so the tokens adapt the
+image-only path. Without a prompt the model predicts depth normalized to the prompt's range
+(affine-invariant depth, ``output_kind="depth"``); evaluate it with scale-and-shift alignment.
+`PromptDepthAnythingAdapter.forward_normalized` takes a prompt for your own use.
+
+ZoeDepth (BEiT or DINOv2 backbone) predicts metric depth. Its image processor pads the input
+(``do_pad``); the adapter does not, so the image's border is not mirrored as in ZoeDepth's
+reference pipeline.
+
+Where the encoder's blocks are is the backends' business (`tokenadapt.backends`): the adapters
+check at construction that the Hugging Face backend accepts the model.
 """
 
 from __future__ import annotations
@@ -16,6 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from tokenadapt.backends import resolve_blocks
 from tokenadapt.models.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -23,7 +39,7 @@ from tokenadapt.models.base import (
     register_adapter,
 )
 
-__all__ = ["DPTAdapter", "DepthAnythingAdapter"]
+__all__ = ["DPTAdapter", "DepthAnythingAdapter", "PromptDepthAnythingAdapter", "ZoeDepthAdapter"]
 
 _HALF = (0.5, 0.5, 0.5)  # MiDaS v3 / DPT normalization
 
@@ -32,29 +48,26 @@ def _patch(size: Any) -> int:
     return int(size[0] if isinstance(size, (list, tuple)) else size)
 
 
-def _dpt_decoder_stages(model: nn.Module) -> list[nn.Module]:
+def _dpt_decoder_stages(neck: nn.Module, head: nn.Module) -> list[nn.Module]:
     """DPT / Depth Anything: reassemble layers, the neck's 3x3 convolutions, fusion layers, head convolutions.
 
     Stages without parameters (the hybrid's ``Identity`` reassemble slots) are left out; each
     stage's output is a feature map ``(B, C, h, w)`` (the head's last convolution: ``C = 1``,
     before its activation).
     """
-    neck, head = model.neck, model.head
     stages = [layer for layer in neck.reassemble_stage.layers if any(True for _ in layer.parameters())]
     stages += list(neck.convs) + list(neck.fusion_stage.layers)
     stages += [m for m in head.modules() if isinstance(m, nn.Conv2d)]
     return stages
 
 
-def _encoder_layers(backbone: nn.Module, model: nn.Module) -> list[nn.Module]:
-    layers = getattr(getattr(backbone, "encoder", None), "layer", None)
-    if not isinstance(layers, nn.ModuleList):
-        raise TypeError(
-            f"cannot find the transformer blocks of {type(model).__name__}'s backbone "
-            f"{type(backbone).__name__} (expected backbone.encoder.layer); wrap the model in "
-            "tokenadapt.models.GenericAdapter(model, forward=..., blocks=..., patch_size=...)"
-        )
-    return list(layers)
+def _dpt_head_defaults(model: nn.Module, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Depth Anything / Prompt Depth Anything: patch size, ImageNet normalization, metric or relative."""
+    config = model.config
+    kwargs.setdefault("patch_size", _patch(config.patch_size))
+    kwargs.setdefault("mean", IMAGENET_MEAN)
+    kwargs.setdefault("std", IMAGENET_STD)
+    return kwargs
 
 
 @register_adapter("DepthAnythingForDepthEstimation")
@@ -73,21 +86,15 @@ class DepthAnythingAdapter(DepthAdapter):
 
     @classmethod
     def from_model(cls, model: nn.Module, **kwargs: Any) -> DepthAnythingAdapter:
-        config = model.config
-        kwargs.setdefault("patch_size", _patch(config.patch_size))
-        kwargs.setdefault("mean", IMAGENET_MEAN)
-        kwargs.setdefault("std", IMAGENET_STD)
+        resolve_blocks(model)  # refuses a backbone that cannot take tokens, naming why
+        kwargs = _dpt_head_defaults(model, kwargs)
         if kwargs.get("output_kind") is None:
-            metric = getattr(config, "depth_estimation_type", "relative") == "metric"
+            metric = getattr(model.config, "depth_estimation_type", "relative") == "metric"
             kwargs["output_kind"] = "depth" if metric else "disparity"
         return cls(model, **kwargs)
 
-    @property
-    def blocks(self) -> list[nn.Module]:
-        return _encoder_layers(self.model.backbone, self.model)
-
     def decoder_stages(self) -> list[nn.Module]:
-        return _dpt_decoder_stages(self.model)
+        return _dpt_decoder_stages(self.model.neck, self.model.head)
 
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
         return self.model(pixel_values=pixel_values).predicted_depth  # (B, H, W)
@@ -96,7 +103,8 @@ class DepthAnythingAdapter(DepthAdapter):
 @register_adapter("DPTForDepthEstimation")
 class DPTAdapter(DepthAdapter):
     """DPT / MiDaS v3: DPT-Large (ViT), DPT-Hybrid (``is_hybrid=True``, BiT stem) and DPT with a
-    ``backbone_config`` ViT-like backbone (e.g. DINOv2). Output: relative disparity by default.
+    ``backbone_config`` ViT-like backbone: DINOv2, or BEiT (MiDaS v3.1 BEiT-L, relative-position
+    bias). Output: relative disparity by default. Swin-v2 backbones (MiDaS v3.1 Swin) are refused.
     """
 
     @classmethod
@@ -112,19 +120,14 @@ class DPTAdapter(DepthAdapter):
             patch = backbone.patch_size
         else:
             patch = config.patch_size
+        resolve_blocks(model)
         kwargs.setdefault("patch_size", _patch(patch))
         kwargs.setdefault("mean", _HALF)
         kwargs.setdefault("std", _HALF)
         return cls(model, **kwargs)
 
-    @property
-    def blocks(self) -> list[nn.Module]:
-        if getattr(self.model, "backbone", None) is not None:
-            return _encoder_layers(self.model.backbone, self.model)
-        return _encoder_layers(self.model.dpt, self.model)
-
     def decoder_stages(self) -> list[nn.Module]:
-        return _dpt_decoder_stages(self.model)
+        return _dpt_decoder_stages(self.model.neck, self.model.head)
 
     def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
         model, config = self.model, self.model.config
@@ -150,3 +153,52 @@ class DPTAdapter(DepthAdapter):
         grid = (pixel_values.shape[-2] // self.patch_size, pixel_values.shape[-1] // self.patch_size)
         features = model.neck(features, *grid)
         return model.head(features)  # (B, h, w)
+
+
+@register_adapter("PromptDepthAnythingForDepthEstimation")
+class PromptDepthAnythingAdapter(DepthAdapter):
+    """Prompt Depth Anything: Depth Anything with an optional prompt depth ``(B, 1, h, w)``.
+
+    Output: depth (``output_kind="depth"``), normalized to the prompt's range; without a prompt
+    (what the recipe feeds it) that range is unknown, so the prediction is depth up to scale and
+    shift. See the module docstring.
+    """
+
+    output_kind = "depth"
+
+    @classmethod
+    def from_model(cls, model: nn.Module, **kwargs: Any) -> PromptDepthAnythingAdapter:
+        resolve_blocks(model)
+        return cls(model, **_dpt_head_defaults(model, kwargs))
+
+    def decoder_stages(self) -> list[nn.Module]:
+        return _dpt_decoder_stages(self.model.neck, self.model.head)
+
+    def forward_normalized(self, pixel_values: torch.Tensor, prompt_depth: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, 3, H, W)`` normalized images, optional prompt depth ``(B, 1, h, w)`` in metres -> ``(B, H, W)``."""
+        return self.model(pixel_values=pixel_values, prompt_depth=prompt_depth).predicted_depth
+
+
+@register_adapter("ZoeDepthForDepthEstimation")
+class ZoeDepthAdapter(DepthAdapter):
+    """ZoeDepth (BEiT or DINOv2 backbone): metric depth in metres.
+
+    Decoder stages: the neck (reassemble layers, 3x3 convolutions, fusion layers) and the relative
+    head's convolutions; the metric head (bins and attractors) is left as it is.
+    """
+
+    output_kind = "depth"
+
+    @classmethod
+    def from_model(cls, model: nn.Module, **kwargs: Any) -> ZoeDepthAdapter:
+        resolve_blocks(model)
+        kwargs.setdefault("patch_size", _patch(model.config.backbone_config.patch_size))
+        kwargs.setdefault("mean", _HALF)
+        kwargs.setdefault("std", _HALF)
+        return cls(model, **kwargs)
+
+    def decoder_stages(self) -> list[nn.Module]:
+        return _dpt_decoder_stages(self.model.neck, self.model.relative_head)
+
+    def forward_normalized(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return self.model(pixel_values=pixel_values).predicted_depth  # (B, h, w)

@@ -14,7 +14,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from tokenadapt.models import hf as _builtin_hf  # noqa: F401  (the built-in adapters register on import)
+from tokenadapt.models import depth_pro as _builtin_depth_pro  # noqa: F401  (the built-in adapters register on import)
+from tokenadapt.models import hf as _builtin_hf  # noqa: F401
 from tokenadapt.models.base import DepthAdapter, OutputKind, adapter_registry
 
 __all__ = ["adapter_for", "as_adapter", "load_depth_model", "registered_adapters"]

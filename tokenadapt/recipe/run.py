@@ -124,12 +124,13 @@ class TrainingRun:
             decoder = dict(decoder=stages, decoder_kind=cfg.decoder_kind, decoder_rank=cfg.decoder_rank,
                            with_tokens=cfg.adapt == "tokens+decoder")
         gen = torch.Generator().manual_seed(cfg.seed)
+        # No blocks=: the backends find them on the model (the token file records which family).
         # PEFT draws LoRA's A from the global generator: fork it so the init is a function of the seed.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             return add_calibration_tokens(
                 adapter.model, layers=list(cfg.layers) if cfg.layers is not None else None, m=cfg.m, mode=cfg.mode,
-                name=cfg.set_name, blocks=adapter.blocks, init_std=cfg.init_std, generator=gen, **decoder,
+                name=cfg.set_name, init_std=cfg.init_std, generator=gen, **decoder,
             )
 
     def close(self) -> None:

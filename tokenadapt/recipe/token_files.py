@@ -35,7 +35,9 @@ def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iter
             f"cannot load {str(path)!r}: the model already carries calibration tokens; call "
             "tokens.remove() first, or evaluate the attached tokens without passing token files"
         )
-    tokens = load_calibration_tokens(adapter.model, path, blocks=adapter.blocks, decoder=adapter.decoder_stages() or None)
+    # No blocks=: the backends find them, as when the file was written (files recorded "explicit"
+    # before the recipe stopped passing blocks= hold the same blocks, and load the same).
+    tokens = load_calibration_tokens(adapter.model, path, decoder=adapter.decoder_stages() or None)
     try:
         yield tokens
     finally:
