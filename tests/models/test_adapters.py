@@ -5,19 +5,18 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Callable
-from dataclasses import dataclass
 
 import pytest
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adapter_cases import CASES, REFUSALS, Case
+
 import tokenadapt as ta
 from tokenadapt.models import (
     DepthAdapter,
     DepthAnythingAdapter,
-    DPTAdapter,
     GenericAdapter,
     adapter_for,
     as_adapter,
@@ -26,52 +25,27 @@ from tokenadapt.models import (
     register_adapter,
     registered_adapters,
 )
-from tokenadapt_lab.tiny import TimmDepth, depth_anything, dpt_dinov2, dpt_hybrid, dpt_large, lively
+from tokenadapt_lab.tiny import depth_anything
 
 
-@dataclass
-class Case:
-    name: str
-    build: Callable[[], nn.Module]
-    adapter: type[DepthAdapter]
-    patch: int
-    kind: str
-    size: tuple[int, int]  # a valid, non-square size
-    norm: tuple[tuple[float, float, float], tuple[float, float, float]]  # (mean, std)
-
-
-IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
-HALF = ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))
-HF_CASES = [
-    Case("depth-anything-relative", depth_anything, DepthAnythingAdapter, 14, "disparity", (28, 42), IMAGENET),
-    Case("depth-anything-v2-metric", lambda: depth_anything(metric=True), DepthAnythingAdapter, 14, "depth",
-         (42, 28), IMAGENET),
-    Case("depth-anything-giant-swiglu", lambda: depth_anything(swiglu=True), DepthAnythingAdapter, 14,
-         "disparity", (28, 56), IMAGENET),
-    Case("dpt-large", dpt_large, DPTAdapter, 8, "disparity", (32, 48), HALF),
-    Case("dpt-hybrid", dpt_hybrid, DPTAdapter, 16, "disparity", (32, 48), HALF),
-    Case("dpt-dinov2-backbone", dpt_dinov2, DPTAdapter, 14, "disparity", (28, 42), HALF),
-]
-CASES = HF_CASES + [
-    Case("generic-timm", lambda: GenericAdapter(TimmDepth()).model, GenericAdapter, 16, "disparity", (32, 48),
-         IMAGENET),
-]
+HF_CASES = [c for c in CASES if c.hf]
+OWN_FORWARD = [c for c in HF_CASES if c.side is not None]
 
 
 def _adapter(case: Case) -> DepthAdapter:
-    model = lively(case.build())
-    return GenericAdapter(model) if case.adapter is GenericAdapter else adapter_for(model)
+    model = case.make()
+    return GenericAdapter(model) if not case.hf else adapter_for(model)
 
 
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
 def test_adapter_describes_model(case: Case) -> None:
     adapter = _adapter(case)
-    assert type(adapter) is case.adapter
+    assert type(adapter).__name__ == case.adapter
     assert (adapter.patch_size, adapter.output_kind) == (case.patch, case.kind)
     assert (adapter.mean, adapter.std) == case.norm
     blocks = adapter.blocks
     model_modules = {id(m) for m in adapter.model.modules()}
-    assert len(blocks) in (2, 4) and all(id(b) in model_modules for b in blocks)
+    assert len(blocks) in (2, 4, 6) and all(id(b) in model_modules for b in blocks)
     assert len({id(b) for b in blocks}) == len(blocks)
 
 
@@ -85,11 +59,11 @@ def test_prediction_shape_and_gradient(case: Case) -> None:
     assert images.grad is not None and images.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("case", HF_CASES, ids=lambda c: c.name)
+@pytest.mark.parametrize("case", OWN_FORWARD, ids=lambda c: c.name)
 def test_matches_the_models_own_forward(case: Case) -> None:
     # At a square size every HF model accepts, the adapter equals model(pixel_values) resized.
     adapter = _adapter(case)
-    side = 2 * case.patch if case.patch != 8 else 32
+    side = case.side
     images = torch.rand(2, 3, side, side, generator=torch.Generator().manual_seed(1))
     mean, std = (torch.tensor(v).view(1, 3, 1, 1) for v in case.norm)
     with torch.no_grad():
@@ -104,6 +78,9 @@ def test_matches_the_models_own_forward(case: Case) -> None:
 def test_bad_size_names_nearest_valid_sizes(case: Case) -> None:
     adapter = _adapter(case)
     p = case.patch
+    if p == 1:  # any size fits (the adapter resizes to the model's own)
+        assert adapter(torch.rand(1, 3, 31, 33)).shape == (1, 31, 33)
+        return
     with pytest.raises(ValueError, match=rf"multiples of the patch size {p}.*width {2 * p + 1} -> {2 * p} or {3 * p}"):
         adapter(torch.rand(1, 3, 2 * p, 2 * p + 1))
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
@@ -116,7 +93,8 @@ def test_blocks_take_calibration_tokens(case: Case) -> None:
     images = torch.rand(1, 3, *case.size)
     with torch.no_grad():
         base = adapter(images)
-    tokens = ta.add_calibration_tokens(adapter.model, m=2, blocks=adapter.blocks, init_std=1.0)
+    tokens = ta.add_calibration_tokens(adapter.model, m=2, init_std=1.0)  # the backend finds the blocks
+    assert tokens.blocks == tuple(adapter.blocks) and tokens.family != "explicit"
     try:
         with torch.no_grad():
             tuned = adapter(images)
@@ -130,18 +108,43 @@ def test_blocks_take_calibration_tokens(case: Case) -> None:
 
 @pytest.mark.parametrize("case", HF_CASES, ids=lambda c: c.name)
 def test_load_depth_model_from_local_directory(case: Case, tmp_path) -> None:
-    model = lively(case.build())
+    model = case.make()
     model.save_pretrained(tmp_path)
     (tmp_path / "preprocessor_config.json").write_text(json.dumps({"image_mean": [0.1, 0.2, 0.3],
                                                                    "image_std": [0.4, 0.5, 0.6]}))
     adapter = load_depth_model(tmp_path)
-    assert type(adapter) is case.adapter and not adapter.model.training
+    assert type(adapter).__name__ == case.adapter and not adapter.model.training
     assert adapter.mean == (0.1, 0.2, 0.3) and adapter.std == (0.4, 0.5, 0.6)
     images = torch.rand(1, 3, *case.size)
     expected = type(adapter).from_model(model, mean=(0.1, 0.2, 0.3), std=(0.4, 0.5, 0.6))
     with torch.no_grad():
         torch.testing.assert_close(adapter(images), expected(images))
-    assert type(as_adapter(str(tmp_path))) is case.adapter  # what evaluate(model=path) and predict use
+    assert type(as_adapter(str(tmp_path))).__name__ == case.adapter  # what evaluate(model=path) and predict use
+
+
+@pytest.mark.parametrize("refusal", REFUSALS, ids=lambda r: r.name)
+def test_refused_layouts_name_the_reason(refusal, tmp_path) -> None:
+    refusal.build().save_pretrained(tmp_path)
+    with pytest.raises(TypeError, match=refusal.match):
+        load_depth_model(tmp_path)
+
+
+def test_prompt_depth_is_optional() -> None:
+    adapter = _adapter(next(c for c in CASES if c.name == "prompt-depth-anything"))
+    images = adapter.normalize(torch.rand(1, 3, 28, 42))
+    prompt = torch.rand(1, 1, 8, 12) * 4 + 1  # metres, e.g. a phone's LiDAR
+    with torch.no_grad():
+        alone = adapter.forward_normalized(images)
+        prompted = adapter.forward_normalized(images, prompt)
+    assert alone.shape == prompted.shape and not torch.allclose(alone, prompted)
+
+
+def test_depth_pro_token_order_is_patch_image_fov() -> None:
+    model = next(c for c in CASES if c.name == "depth-pro-fov").make()
+    blocks = adapter_for(model).blocks
+    encoders = [model.depth_pro.encoder.patch_encoder, model.depth_pro.encoder.image_encoder, model.fov_model.fov_encoder]
+    expected = [layer for encoder in encoders for layer in encoder.model.encoder.layer]
+    assert [id(b) for b in blocks] == [id(b) for b in expected]
 
 
 def test_load_depth_model_errors(tmp_path, monkeypatch) -> None:
