@@ -3,10 +3,12 @@
     python scripts/support_table.py                       # print the Markdown table
     python scripts/support_table.py --write docs/SUPPORT.md
 
-Every row is a case of tests/core/families.py: the supported families are the
-ones tests/core/test_families.py runs (tokens change the output, off and remove()
-are bit-exact, gradients reach only the tokens, ...), the refused ones the cases
-whose refusal it checks. tests/core/test_support_table.py fails when
+Every family row is a case of tests/core/families.py: the supported families are
+the ones tests/core/test_families.py runs (tokens change the output, off and
+remove() are bit-exact, gradients reach only the tokens, ...), the refused ones the
+cases whose refusal it checks. Every adapter row is a case of
+tests/models/adapter_cases.py, which tests/models/test_adapters.py and
+tests/models/test_adapter_recipe.py (the CLI recipe end to end) run. tests/core/test_support_table.py fails when
 docs/SUPPORT.md is not this script's output, so the table cannot drift.
 """
 
@@ -20,6 +22,7 @@ from types import ModuleType
 
 ROOT = Path(__file__).resolve().parents[1]
 FAMILIES = ROOT / "tests" / "core" / "families.py"
+ADAPTERS = ROOT / "tests" / "models" / "adapter_cases.py"
 
 HEADER = """# Supported model families
 
@@ -41,13 +44,39 @@ gradients reach only the tokens, and that token files round-trip.
 """
 
 
-def load_families() -> ModuleType:
-    """Import tests/core/families.py by path (it is not part of the package)."""
-    spec = importlib.util.spec_from_file_location("families", FAMILIES)
+def _load(name: str, path: Path) -> ModuleType:
+    """Import a test-case module by path (it is not part of the package)."""
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("families", module)
+    sys.modules.setdefault(name, module)
     spec.loader.exec_module(module)
     return module
+
+
+def load_families() -> ModuleType:
+    """tests/core/families.py: the model families."""
+    return _load("families", FAMILIES)
+
+
+def load_adapters() -> ModuleType:
+    """tests/models/adapter_cases.py: the depth adapters."""
+    return _load("adapter_cases", ADAPTERS)
+
+
+ADAPTER_HEADER = """
+## Depth adapters
+
+`tokenadapt.models.load_depth_model(folder)` (and `--model folder` in the CLI) picks the
+adapter by the model's class. Each supported row is a tiny random model on which
+`tests/models/test_adapters.py` checks the output kind, size and normalization, the gradient,
+the model's own forward, tokens on/off and loading from a `save_pretrained` folder; rows with
+*Recipe* = yes also train 2 steps, predict and evaluate through the `tokenadapt` CLI
+(`tests/models/test_adapter_recipe.py`). *Patch*: image sides must be multiples of it (1: any
+size; the adapter resizes).
+
+| Model | Adapter | Status | Output | Patch | Recipe | Notes | Test case |
+|---|---|---|---|---|---|---|---|
+"""
 
 
 def _cell(text: str) -> str:
@@ -71,7 +100,21 @@ def table() -> str:
         note = f"{refusal.reason}. Instead: {refusal.instead}"
         cells = [refusal.library, refusal.classes, "refused", "—", "—", "—", note, f"`{refusal.name}`"]
         rows.append("| " + " | ".join(_cell(c) for c in cells) + " |")
-    return HEADER + "\n".join(rows) + "\n"
+    return HEADER + "\n".join(rows) + "\n" + _adapter_rows()
+
+
+def _adapter_rows() -> str:
+    adapters = load_adapters()
+    rows = []
+    for case in adapters.CASES:
+        cells = [case.classes, f"`{case.adapter}`", "supported", case.kind, str(case.patch),
+                 "yes" if case.recipe is not None else "—", case.note or "—", f"`{case.name}`"]
+        rows.append("| " + " | ".join(_cell(c) for c in cells) + " |")
+    for refusal in adapters.REFUSALS:
+        cells = [refusal.classes, "—", "refused", "—", "—", "—", f"{refusal.reason}. Instead: {refusal.instead}",
+                 f"`{refusal.name}`"]
+        rows.append("| " + " | ".join(_cell(c) for c in cells) + " |")
+    return ADAPTER_HEADER + "\n".join(rows) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -86,11 +86,14 @@ class Case:
     dynamic: int | None = None
     mixed: str | None = None
     note: str = ""
+    mixed_error: type[Exception] = NotImplementedError
+    maps: bool = True
 
     @property
     def attentions(self) -> bool:
-        """Returns attention maps with ``output_attentions=True`` (every transformers model, eager attention)."""
-        return self.library == "transformers"
+        """Returns one attention map per block with ``output_attentions=True`` (transformers models with
+        one encoder, eager attention)."""
+        return self.library == "transformers" and self.maps
 
     def make(self, seed: int = 0, batch: int = 2, size: int | None = None) -> tuple[nn.Module, torch.Tensor]:
         torch.manual_seed(seed)
@@ -285,6 +288,10 @@ CASES = [
     Case("hf-dpt-beit", _HF, "DPTForDepthEstimation (BEiT backbone)", _hf("DPTForDepthEstimation", _dpt_beit, True), 32, 4, 32, dynamic=48),
     Case("hf-zoedepth-beit", _HF, "ZoeDepthForDepthEstimation (BEiT backbone)", _hf("ZoeDepthForDepthEstimation", _zoedepth_beit, True), 32, 4, 32, dynamic=48),
     Case("hf-depth-anything", _HF, "DepthAnythingForDepthEstimation", _hf("DepthAnythingForDepthEstimation", _depth_anything), 28, 4, 32, dynamic=42),
+    Case("hf-depth-pro", _HF, "DepthProForDepthEstimation", lambda: _depth_pro(), 64, 4, 32, mixed="batch has", mixed_error=ValueError, maps=False,
+         note="patch + image encoders: one token set, patch layers first; mixed-camera batches refused (the patch encoder's batch is tiles)"),
+    Case("hf-depth-pro-fov", _HF, "DepthProForDepthEstimation (use_fov_model=True)", lambda: _depth_pro(fov=True), 64, 6, 32, mixed="batch has",
+         mixed_error=ValueError, maps=False, note="+ FOV encoder, its layers last"),
 ]
 CASE_IDS = [c.name for c in CASES]
 
@@ -295,12 +302,12 @@ def _swin() -> nn.Module:
     return SwinModel(SwinConfig(image_size=32, patch_size=4, embed_dim=16, depths=[1, 1], num_heads=[1, 2], window_size=4))
 
 
-def _depth_pro() -> nn.Module:
+def _depth_pro(fov: bool = False) -> nn.Module:
     from transformers import DepthProConfig, DepthProForDepthEstimation
 
     small = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "mlp_ratio": 2, "image_size": 32, "patch_size": 8}
     config = DepthProConfig(
-        patch_size=32, patch_model_config=small, image_model_config=small, fov_model_config=small, use_fov_model=False,
+        patch_size=32, patch_model_config=small, image_model_config=small, fov_model_config=small, use_fov_model=fov,
         scaled_images_ratios=[0.5, 1.0], scaled_images_overlap_ratios=[0.0, 0.25], scaled_images_feature_dims=[16, 16],
         intermediate_hook_ids=[1, 0], intermediate_feature_dims=[16, 16], fusion_hidden_size=16,
     )
@@ -321,11 +328,6 @@ REFUSALS = [
     Refusal(
         "hf-clip-text", _HF, "CLIPTextModel", _hf("CLIPTextModel", lambda: _cfg("CLIPTextConfig", image_size=None, patch_size=None)),
         "text encoder", "calibration tokens adapt vision towers", "CLIPVisionModel / SiglipVisionModel",
-    ),
-    Refusal(
-        "hf-depth-pro", _HF, "DepthProForDepthEstimation", _depth_pro, "2 separate transformer encoders",
-        "patch and image encoders are separate layer lists; one call patches one list",
-        "blocks=[...] listing the layers of both encoders (layerwise or shared mode)",
     ),
 ]
 REFUSAL_IDS = [r.name for r in REFUSALS]

@@ -82,7 +82,7 @@ def test_mixed_camera_batch_matches_each_sample_alone_or_refuses(case):
     selection = ["cam_a", None, "cam_b"]
     tokens.use(selection)
     if case.mixed is not None:
-        with pytest.raises(NotImplementedError, match=case.mixed):
+        with pytest.raises(case.mixed_error, match=case.mixed):
             _features(case, model, images)
         tokens.use("cam_a")  # one camera per batch still works
         assert _features(case, model, images)[0].shape[0] == 3

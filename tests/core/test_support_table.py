@@ -25,3 +25,6 @@ def test_every_case_has_a_row_and_every_refusal_names_an_alternative():
     text = module.table()
     assert all(f"`{c.name}`" in text for c in [*families.CASES, *families.REFUSALS])
     assert all(r.reason and r.instead and f"Instead: {r.instead}" in text for r in families.REFUSALS)
+    adapters = module.load_adapters()
+    assert all(f"`{c.name}`" in text for c in [*adapters.CASES, *adapters.REFUSALS])
+    assert all(f"Instead: {r.instead}" in text for r in adapters.REFUSALS)

@@ -205,5 +205,5 @@ CASES = [
 
 REFUSALS = [
     Refusal("dpt-swinv2", "DPTForDepthEstimation (MiDaS v3.1 Swin-v2 backbone)", dpt_swinv2, "Swin-v2 backbone",
-            "windowed attention has no place for calibration tokens", "a ViT-based DPT (DPT-Large, DPT-Hybrid, BEiT)"),
+            "windowed attention has no place for calibration tokens", "a ViT-based DPT (DPT-Large, DPT-Hybrid, DPT on BEiT or DINOv2)"),
 ]

@@ -9,9 +9,8 @@ import sys
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
-
 from adapter_cases import CASES, REFUSALS, Case
+from torch import nn
 
 import tokenadapt as ta
 from tokenadapt.models import (
@@ -26,7 +25,6 @@ from tokenadapt.models import (
     registered_adapters,
 )
 from tokenadapt_lab.tiny import depth_anything
-
 
 HF_CASES = [c for c in CASES if c.hf]
 OWN_FORWARD = [c for c in HF_CASES if c.side is not None]

@@ -138,7 +138,7 @@ def resolve_blocks(model: nn.Module) -> BlockSpec:
         f"no backend knows {type(model).__module__}.{type(model).__qualname__}; supported families: "
         f"{registered_backends()} (timm VisionTransformer, Eva, Beit, VisionTransformerRelPos; Hugging Face "
         "ViT, DeiT, ViTMAE, Dinov2, DINOv3, CLIP/SigLIP/SigLIP2 vision, BEiT, Data2Vec-vision and the DPT, "
-        "Depth Anything and ZoeDepth models on them; see docs/SUPPORT.md). For your own architecture pass "
+        "(Prompt) Depth Anything, ZoeDepth and Depth Pro models on them; see docs/SUPPORT.md). For your own architecture pass "
         "blocks=[...] (the transformer blocks in order) or register a Backend"
     )
 

@@ -37,7 +37,7 @@ _HALF = (0.5, 0.5, 0.5)  # Depth Pro's image processor: IMAGENET_STANDARD_MEAN /
 
 def native_size(config: Any) -> int:
     """Depth Pro's input side: the tile size over the smallest scale (384 / 0.25 = 1536)."""
-    return int(round(config.patch_size / min(config.scaled_images_ratios)))
+    return round(config.patch_size / min(config.scaled_images_ratios))
 
 
 @register_adapter("DepthProForDepthEstimation")

@@ -115,7 +115,7 @@ class DPTAdapter(DepthAdapter):
             if getattr(backbone, "model_type", None) == "swinv2":
                 raise TypeError(
                     "DPT with a Swin-v2 backbone is not supported: its windowed attention has no place "
-                    "for calibration tokens; use a ViT-based DPT (DPT-Large, DPT-Hybrid) instead"
+                    "for calibration tokens; use a ViT-based DPT (DPT-Large, DPT-Hybrid, DPT on BEiT or DINOv2) instead"
                 )
             patch = backbone.patch_size
         else:
