@@ -23,10 +23,21 @@ def _same(a, b):
     return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
 
 
+def _frozen_features(case, model, images):
+    """Features of ``model`` with every parameter frozen, as `add_calibration_tokens` leaves it.
+
+    Tokens off must equal the *frozen* base model: torch's CPU kernels may round differently when
+    a weight does not require grad (seen on SigLIP's `nn.MultiheadAttention` pooling head, outside
+    any patched block: 1 ulp), so the reference freezes a copy the same way.
+    """
+    frozen = copy.deepcopy(model).requires_grad_(False)
+    return _features(case, frozen, images)
+
+
 @pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
 def test_off_and_remove_are_bit_exact_and_state_dict_is_untouched(case):
     model, images = case.make()
-    base = _features(case, model, images)
+    base, frozen_base = _features(case, model, images), _frozen_features(case, model, images)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     flags = [p.requires_grad for p in model.parameters()]  # ViTMAE's fixed sin-cos table is frozen
 
@@ -39,7 +50,7 @@ def test_off_and_remove_are_bit_exact_and_state_dict_is_untouched(case):
 
     assert [o.shape for o in on] == [b.shape for b in base]  # every exposed feature keeps its shape
     assert not torch.equal(on[0], base[0])
-    assert _same(off, base)
+    assert _same(off, frozen_base)
     assert list(patched_state) == list(state)
     assert all(torch.equal(patched_state[k], state[k]) for k in state)
 
@@ -115,7 +126,7 @@ def test_attention_maps_cover_the_original_sequence(case):
 @pytest.mark.parametrize("case", [c for c in CASES if c.dynamic], ids=lambda c: c.name)
 def test_other_input_sizes_still_work(case):
     model, images = case.make(size=case.dynamic)
-    base = _features(case, model, images)
+    base = _frozen_features(case, model, images)
     tokens = ta.add_calibration_tokens(model, m=3)
     on = _features(case, model, images)
     with tokens.disabled():
