@@ -72,7 +72,8 @@ def score_family(model, family: str, camera, n: int, seed: int, max_depth: float
     data = SyntheticDepthDataset(family, camera, n, seed=seed).stack()
     images, raydist = data["image"].float() / 255, data["raydist"]
     mask = (raydist > 1e-3) & (raydist <= max_depth)  # every pixel that hits a surface in range
-    pred = torch.cat([model(images[i : i + 32]) for i in range(0, n, 32)])
+    with torch.no_grad():  # inference only: no autograd graph (less memory, no grad-to-scalar warnings)
+        pred = torch.cat([model(images[i : i + 32]) for i in range(0, n, 32)])
     inv = torch.where(mask, 1.0 / raydist.clamp_min(1e-3), 0.0)
     count = mask.float().sum(0)
     mean_map = torch.where(count > 0, inv.sum(0) / count.clamp_min(1), inv.sum() / mask.sum().clamp_min(1))
