@@ -129,8 +129,10 @@ def profile_forward(fn) -> tuple[int, list[str]]:
 class Variants:
     """One model that switches between the three variants in place."""
 
-    def __init__(self, adapter, m: int) -> None:
+    def __init__(self, adapter, m: int, attach=None) -> None:
         self.adapter, self.m, self.tokens = adapter, m, None
+        self.attach = attach or (lambda: ta.add_calibration_tokens(
+            adapter.model, m=m, blocks=adapter.blocks, generator=torch.Generator().manual_seed(0)))
 
     def set(self, variant: str) -> None:
         if variant == "base":
@@ -139,8 +141,7 @@ class Variants:
                 self.tokens = None
             return
         if self.tokens is None:
-            self.tokens = ta.add_calibration_tokens(self.adapter.model, m=self.m, blocks=self.adapter.blocks,
-                                                    generator=torch.Generator().manual_seed(0))
+            self.tokens = self.attach()
 
     def context(self, variant: str):
         """`tokens.disabled()` for the off variant, nothing otherwise."""
@@ -150,21 +151,28 @@ class Variants:
         return sum(p.numel() * p.element_size() for p in self.adapter.model.parameters())
 
 
-def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: int = 1) -> dict[str, Any]:
-    """FLOPs, op sequences, parameter and peak memory, and interleaved timings of the three variants."""
+def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: int = 1, attach=None,
+            profile: bool = True) -> dict[str, Any]:
+    """FLOPs, op sequences, parameter and peak memory, and interleaved timings of the three variants.
+
+    `attach`: a callable that adds the "on" set to `adapter` and returns its tokens (default: m tokens
+    on every block); `profile=False` skips the profiled forwards (peak memory, op sequences);
+    `rounds=0` skips the timings. `off_equals_base` / `on_equals_base`: bit-exact output comparisons.
+    """
     x = torch.rand(batch, 3, *size)
-    v = Variants(adapter, m)
+    v = Variants(adapter, m, attach)
     out: dict[str, Any] = {"blocks": len(adapter.blocks)}
-    flops, ops, mem, params = {}, {}, {}, {}
+    flops, ops, mem, params, y = {}, {}, {}, {}, {}
     with torch.inference_mode():
         for name in VARIANTS:  # one counted forward each; doubles as the warm-up
             v.set(name)
             counter = FlopCounterMode(display=False, custom_mapping=FLOP_MAPPING)
             with counter, v.context(name):
-                adapter(x)
+                y[name] = adapter(x)
             flops[name], params[name] = counter.get_total_flops(), v.param_bytes()
-            with v.context(name):
-                mem[name], ops[name] = profile_forward(lambda: adapter(x))
+            if profile:
+                with v.context(name):
+                    mem[name], ops[name] = profile_forward(lambda: adapter(x))
         times: dict[str, list[float]] = {k: [] for k in VARIANTS}
         cpu: dict[str, list[float]] = {k: [] for k in VARIANTS}  # process CPU time: less hit by other jobs
         for r in range(rounds):
@@ -178,10 +186,12 @@ def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: 
                     cpu[name].append(time.process_time() - c)
     v.set("base")
     out["flops"], out["params"], out["peak"], out["times"], out["cpu"] = flops, params, mem, times, cpu
-    out["sdpa_calls"] = {k: sum(op.removeprefix("aten::") in FUSED_SDPA for op in ops[k]) for k in VARIANTS}
-    out["softmax_calls"] = {k: sum(op in ("aten::_softmax", "aten::softmax") for op in ops[k]) for k in VARIANTS}
-    out["off_same_ops_as_base"] = ops["off"] == ops["base"]
-    for clock, series in (("", times), ("cpu_", cpu)):
+    out["off_equals_base"], out["on_equals_base"] = (torch.equal(y[k], y["base"]) for k in ("off", "on"))
+    if profile:
+        out["sdpa_calls"] = {k: sum(op.removeprefix("aten::") in FUSED_SDPA for op in ops[k]) for k in VARIANTS}
+        out["softmax_calls"] = {k: sum(op in ("aten::_softmax", "aten::softmax") for op in ops[k]) for k in VARIANTS}
+        out["off_same_ops_as_base"] = ops["off"] == ops["base"]
+    for clock, series in (("", times), ("cpu_", cpu)) if rounds else ():
         out.update(ratio_stats(series, clock))
     return out
 

@@ -66,19 +66,23 @@ def images(batch: int, size: tuple[int, int], seed: int = 0) -> torch.Tensor:
 
 SPEC: Any = "da2-s"  # the model every part builds (--model); DDP always uses da2-s
 VARIANTS = ["tokens", "tokens-full-save", "finetune", "finetune-as-is", "tokens-cached", "finetune-cached"]
+DECODER_VARIANTS = {"tokens+affine": "affine", "tokens+lora": "lora"}  # TrainConfig(adapt="tokens+decoder"), rank 4
 
 
 def make_run(variant: str, size: tuple[int, int], batch: int, spec: Any = None, out_dir: str | None = None,
              device: str | None = None, amp: str = "none", adapter: Any = None) -> TrainingRun:
     """A `TrainingRun` for `variant` in tokens | tokens-full-save | finetune | finetune-as-is, or tokens-cached /
-    finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up).
+    finetune-cached (teacher predictions cached; the benchmark's fixed batch hits after the warm-up), or
+    tokens+affine / tokens+lora (tokens and a decoder adapter, `DECODER_VARIANTS`).
 
     `device`: where the model is built (None: the CPU); `amp`: the trainer's autocast (none, bf16, fp16);
     `adapter`: train this one (on its device) instead of building `spec`."""
     adapter = adapter or build(spec or SPEC, image_size=size[0], device=device)
     method = "finetune" if variant.startswith("finetune") else "tokens"
     cfg = TrainConfig(batch_size=batch, size=size, method=method, m=8, lean_convs=variant != "tokens-full-save",
-                      teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0, amp=amp)
+                      teacher_cache_gb=1.0 if variant.endswith("-cached") else 0.0, amp=amp,
+                      **({"adapt": "tokens+decoder", "decoder_kind": DECODER_VARIANTS[variant], "decoder_rank": 4}
+                         if variant in DECODER_VARIANTS else {}))
     run = TrainingRun(adapter, [None] * batch, cfg, Path(out_dir or tempfile.mkdtemp()))
     run.variant = variant
     return run
