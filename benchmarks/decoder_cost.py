@@ -27,6 +27,7 @@ events) and the training timings from CUDA events; FLOPs and bit-exactness are c
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import tempfile
@@ -101,7 +102,8 @@ def inference(name: Any, kind: str, size: tuple[int, int], rounds: int, device: 
 def training(variants: list[str], size: tuple[int, int], batch: int, parts: list[str], rounds: int,
              device: str = "cpu", release: bool = False) -> dict[str, dict[str, Any]]:
     """Per variant: trainable parameters and step GFLOP ("flops"), peak bytes ("memory"), seconds per step
-    ("time", `rounds` interleaved steps). The model is `train_cost.SPEC`."""
+    ("time", `rounds` interleaved steps). The model is `train_cost.SPEC`. Each part prints its
+    results as a JSON comment line when it is done, so a run stopped later keeps them."""
     out: dict[str, dict[str, Any]] = {v: {} for v in variants}
     where = None if device == "cpu" else device
     if "flops" in parts:
@@ -111,9 +113,11 @@ def training(variants: list[str], size: tuple[int, int], batch: int, parts: list
             out[v]["trainable"] = sum(p.numel() for p in run.params)
             out[v]["flops"] = sum(train_cost.step_flops(run, x))
             del run
+        print(f"# step flops: {json.dumps(out)}", flush=True)
     if "memory" in parts:
         for r in train_cost.memory(variants, size, batch, release, device):
             out[r["variant"]].update(peak=r["peak"], held=r["held"])
+        print(f"# memory: {json.dumps(out)}", flush=True)
     if "time" in parts and rounds:
         for v, ts in train_cost.timing(variants, size, batch, rounds, device).items():
             out[v]["times"] = ts
@@ -149,9 +153,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def print_inference(name: str, kind: str, r: dict[str, Any]) -> None:
     f = r["flops"]
-    timed = "on_ratio" in r
-    ratios = " | ".join(f"{pct(r[k][0])} ({pct(r[k][1])}..{pct(r[k][2])})" if timed else "not timed"
-                        for k in ("on_ratio", "off_ratio"))
+    ratios = " | ".join(f"{pct(r[k][0])} ({pct(r[k][1])}..{pct(r[k][2])})" if k in r else "not timed"
+                        for k in ("on_ratio", "off_ratio", "cpu_on_ratio", "cpu_off_ratio"))
     ops = {True: "yes", False: "NO"}.get(r.get("off_same_ops_as_base"), "not profiled")
     print(f"| {name} | {kind} | {r['token_params']:,} + {r['decoder_params']:,} "
           f"| {r['requires_grad']:,} ({'=' if r['requires_grad'] == r['set_params'] else '!='} set) "
@@ -173,7 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.models:
         print("\n| model | set | trainable: tokens + decoder | requires_grad in model | token file bytes | GFLOP base "
               "| GFLOP on | GFLOP off | off == base (bit-exact) | on changes output | off ops == base ops "
-              "| time on/base (IQR) | time off/base (IQR) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "| time on/base (IQR) | time off/base (IQR) | CPU time on/base (IQR) | CPU time off/base (IQR) |\n|"
+              + "---|" * 15)
     for name in args.models:
         adapter = build(name, device=None if args.device == "cpu" else args.device)
         for kind in KINDS:
@@ -182,14 +186,13 @@ def main(argv: list[str] | None = None) -> None:
         del adapter
     if args.models:
         print(f"# load average {os.getloadavg()}, {time.perf_counter() - start:.0f} s so far", flush=True)
-    if args.train_models:
-        print(f"\n# training step, batch {args.batch}; time ratios: median of paired per-step ratios to the token step")
-        print("| model | step | trainable params | step GFLOP (fwd + bwd) | GFLOP / tokens | peak memory MiB "
-              "| peak / tokens | held between steps MiB | median s | time / tokens |\n|---|---|---|---|---|---|---|---|---|---|")
     for name in args.train_models:
         train_cost.SPEC = name
         parts = [p for p in args.train_parts if p != "time" or name in args.timed]
         res = training(TRAIN_VARIANTS, args.size, args.batch, parts, args.train_rounds, args.device, args.release_memory)
+        print(f"\n# {name} training step, batch {args.batch}; time: median of paired per-step ratios to the token step")
+        print("| model | step | trainable params | step GFLOP (fwd + bwd) | GFLOP / tokens | peak memory MiB "
+              "| peak / tokens | held between steps MiB | median s | time / tokens |\n|---|---|---|---|---|---|---|---|---|---|")
         ref = res["tokens"]
         for v, r in res.items():
             cells = [f"{r['trainable']:,}" if "trainable" in r else "-"]

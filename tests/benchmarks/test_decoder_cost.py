@@ -94,3 +94,10 @@ def test_bad_arguments_exit_with_a_message(argv, capsys):
 def test_cuda_without_a_gpu_exits():
     with pytest.raises(SystemExit):
         decoder_cost.parse_args(["--device", "cuda"])
+
+
+def test_an_inference_row_fills_every_column(adapter, capsys):
+    r = decoder_cost.inference(TINY["da"], "affine", SIZE, rounds=0, m=4, adapter=adapter)
+    decoder_cost.print_inference("tiny", "affine", r)
+    row = capsys.readouterr().out.strip()
+    assert row.count("|") == 16 and row.count("not timed") == 4 and "| yes | yes | not profiled |" in row
