@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import statistics
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -176,6 +177,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.report_only:
         raw = json.loads(Path(args.out).with_suffix(".json").read_text())
+        incomplete = [seed for seed, rows in raw.items() if any(v not in rows for v in args.variants)]
+        if incomplete:  # an interrupted run: report the seeds that have every variant
+            print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
+            raw = {seed: rows for seed, rows in raw.items() if seed not in incomplete}
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
         Path(args.out).write_text(report(raw, args, cfg, float("nan"), ex.parameter_share(load_sandbox_model(args.weights), cfg)))
         return
