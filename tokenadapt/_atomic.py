@@ -48,7 +48,11 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], obje
         target.parent.mkdir(parents=True, exist_ok=True)
     mode = _final_mode(target)
     sweep_stale(target)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.{_HOST}.{os.getpid()}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.{_HOST}.{os.getpid()}.", suffix=".tmp")
+    except OSError as err:  # name the file the caller asked for, not our temporary one
+        raise type(err)(err.errno, f"{err.strerror} (the folder {str(target.parent)!r} must be writable: the "
+                        "file is written there first, then renamed)", str(target)) from None
     try:
         with os.fdopen(fd, "wb") as file:
             write(file)

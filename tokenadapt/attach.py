@@ -3,12 +3,14 @@
 ``prepare`` checks a model can take tokens and changes nothing; ``attach`` patches its blocks
 and hangs one `CalibrationTokens` on it. `add_calibration_tokens` and
 `load_calibration_tokens` validate everything (and build the values) before ``attach``, so a
-failed call leaves the model exactly as it was.
+failed call leaves the model exactly as it was: what fails after the model was touched (out of
+memory, say) is undone by `_undo_on_error`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 from os import PathLike
 from typing import Any
 
@@ -18,11 +20,13 @@ from torch import nn
 from .backends.registry import BlockSpec, explicit_spec, resolve_blocks
 from .config import DEFAULT_M, Init, Mode, TokenSetConfig
 from .decoder import DecoderAdapters, DecoderConfig, DecoderKind
-from .io import DECODER_PREFIX, read_token_file
-from .patch import patch_block, patched_forward
+from .io import DECODER_PREFIX, class_name, read_token_file
+from .patch import patch_block, patched_forward, unpatch_block
 from .tokens import ATTR, CalibrationTokens, get_calibration_tokens, initial_values
 
 __all__ = ["add_calibration_tokens", "attach", "load_calibration_tokens", "prepare"]
+
+EXPLICIT = "explicit"  # the family `explicit_spec` records for blocks= (no backend vouches for the model)
 
 
 def prepare(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None) -> CalibrationTokens | BlockSpec:
@@ -34,6 +38,7 @@ def prepare(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | Non
     """
     if not isinstance(model, nn.Module):
         raise TypeError(f"model has type {type(model).__name__}; expected a torch.nn.Module")
+    _check_materialised(model)
     existing = get_calibration_tokens(model)
     if existing is not None:
         if blocks is not None and tuple(blocks) != existing.blocks:
@@ -44,6 +49,49 @@ def prepare(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | Non
         if patched_forward(block) is not None:
             raise ValueError(f"block {index} already carries calibration tokens of another model; remove() them first")
     return spec
+
+
+def _check_materialised(model: nn.Module) -> None:
+    """Refuse a model whose weights are on the ``meta`` device: tokens put there would have no values."""
+    meta = next((name for name, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta), None)
+    if meta is not None:
+        raise ValueError(
+            f"{type(model).__name__} has its weights on the 'meta' device ({meta!r} and maybe more): they have "
+            "no values, so tokens added to or loaded into it would have none either. Materialise the model "
+            "first (model.to_empty(device='cpu') and load its weights), then add or load the tokens"
+        )
+
+
+@contextlib.contextmanager
+def _undo_on_error(model: nn.Module, found: CalibrationTokens | BlockSpec) -> Iterator[None]:
+    """Undo what the body did to `model` (patches, freeze, sets, decoder) if it raises, out of memory included.
+
+    `found` is what `prepare` returned: the model's existing tokens (then only the sets, the decoder
+    adapters and the selection this call added are undone) or the `BlockSpec` a new manager patches.
+    """
+    flags = [(p, p.requires_grad) for p in model.parameters()]
+    existing = found if isinstance(found, CalibrationTokens) else None
+    names, active = (existing.names, existing.active) if existing is not None else ([], None)
+    had_decoder = existing is not None and existing.decoder is not None
+    try:
+        yield
+    except BaseException:
+        if existing is None:
+            manager = get_calibration_tokens(model)
+            if manager is not None:
+                manager.remove()
+            for block in found.blocks:  # type: ignore[union-attr]
+                unpatch_block(block)
+        else:
+            for name in [n for n in existing.names if n not in names]:
+                existing.delete_set(name)
+            if not had_decoder and existing.decoder is not None:
+                existing.decoder.remove()
+                existing.decoder = None
+            existing.use(active)
+        for param, flag in flags:
+            param.requires_grad_(flag)
+        raise
 
 
 def attach(model: nn.Module, spec: BlockSpec, freeze_base: bool) -> CalibrationTokens:
@@ -105,6 +153,7 @@ def add_calibration_tokens(
     Returns:
         The model's `CalibrationTokens` (one per model), with the new set active.
     """
+    _check_flags(freeze_base=freeze_base, with_tokens=with_tokens)
     found = prepare(model, blocks, dim)
     # Validate everything, and allocate the values, before touching the model: bad input
     # (or running out of memory) changes nothing.
@@ -118,10 +167,11 @@ def add_calibration_tokens(
     if decoder_kind is not None:
         stages, decoder_cfg = _decoder_config(found, decoder, decoder_channels, decoder_kind, decoder_rank)
     values = initial_values(cfg, generator) if with_tokens else None
-    manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
-    if stages is not None:
-        manager.attach_decoder(stages, decoder_channels)
-    manager.insert_set(cfg, values, decoder_cfg)
+    with _undo_on_error(model, found):
+        manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
+        if stages is not None:
+            manager.attach_decoder(stages, decoder_channels)
+        manager.insert_set(cfg, values, decoder_cfg)
     return manager
 
 
@@ -159,6 +209,7 @@ def load_calibration_tokens(
     expect: dict[str, Any] | None = None,
     decoder: Sequence[nn.Module] | None = None,
     decoder_channels: Sequence[int] | None = None,
+    allow_other_model: bool = False,
 ) -> CalibrationTokens:
     """Attach the token sets of a file to `model` (patching it if needed).
 
@@ -179,25 +230,38 @@ def load_calibration_tokens(
         decoder: the decoder's stages (``adapter.decoder_stages()``), needed when a loaded set
             carries a decoder adapter and the model has none yet.
         decoder_channels: output channels per stage, when they cannot be read off the stages.
+        allow_other_model: load tokens saved from another model class (or backend family) of the
+            same depth and width, a deliberate transfer such as timm DINOv2 -> Hugging Face DINOv2 of
+            the same weights. By default the file's ``model_class`` must be this model's, and its
+            ``family`` too when both name a backend (a file saved with ``blocks=`` records
+            ``explicit`` and is checked by class alone).
 
     Returns:
         The model's `CalibrationTokens`; the last loaded set is active.
 
     Raises:
         FileNotFoundError, TokenFileError: the file is missing or invalid.
-        ValueError: the file does not fit the model (block count, width, names).
+        ValueError: the file does not fit the model (class, block count, width, names).
     """
+    _check_flags(freeze_base=freeze_base, allow_other_model=allow_other_model)
+    _check_load_options(names, rename, expect)
     header, tensors = read_token_file(path)
     selected = list(header["sets"]) if names is None else list(names)
     for name in selected:
         if name not in header["sets"]:
             raise ValueError(f"names={selected}: {name!r} is not in {str(path)!r}, which has {list(header['sets'])}")
     rename = dict(rename or {})
+    unused = sorted(set(rename) - set(selected))
+    if unused:
+        raise ValueError(f"rename={rename!r} renames {unused}, which this call does not load (it loads {selected})")
     found = prepare(model, blocks, None)
     if isinstance(found, CalibrationTokens):
         num_blocks, dim, taken = found.num_blocks, found.dim, set(found.names)
     else:
         num_blocks, dim, taken = len(found.blocks), found.dim, set()
+    if not allow_other_model:
+        target = found.model_class if isinstance(found, CalibrationTokens) else class_name(model)
+        _check_same_model(header, target, found.family, path)
     if header["num_blocks"] != num_blocks:
         raise ValueError(
             f"{str(path)!r} was made for a {header['num_blocks']}-block model ({header['model_class']}); "
@@ -222,12 +286,44 @@ def load_calibration_tokens(
                  if k.startswith(f"{DECODER_PREFIX}{name}.")}
         configs.append((cfg, tensors[name] if header["has_tokens"][name] else None, header["decoders"][name], parts))
     stages = _check_decoders(found, [c[2] for c in configs], decoder, decoder_channels, path)
-    manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
-    if stages is not None:
-        manager.attach_decoder(stages, decoder_channels)
-    for cfg, tensor, decoder_cfg, parts in configs:
-        manager.insert_set(cfg, tensor, decoder_cfg, parts if decoder_cfg is not None else None)
+    with _undo_on_error(model, found):
+        manager = found if isinstance(found, CalibrationTokens) else attach(model, found, freeze_base)
+        if stages is not None:
+            manager.attach_decoder(stages, decoder_channels)
+        for cfg, tensor, decoder_cfg, parts in configs:
+            manager.insert_set(cfg, tensor, decoder_cfg, parts if decoder_cfg is not None else None)
     return manager
+
+
+def _check_flags(**flags: object) -> None:
+    for key, value in flags.items():
+        if not isinstance(value, bool):
+            raise TypeError(f"{key}={value!r}; expected True or False")
+
+
+def _check_load_options(names: object, rename: object, expect: object) -> None:
+    """The shapes of `load_calibration_tokens`' options (their values are checked against the file)."""
+    if names is not None and (isinstance(names, str) or not isinstance(names, Sequence)
+                              or not all(isinstance(n, str) for n in names)):
+        hint = f", e.g. names=[{names!r}]" if isinstance(names, str) else ""
+        raise TypeError(f"names={names!r}; expected None or a list of set names{hint}")
+    if rename is not None and not (isinstance(rename, dict) and all(isinstance(k, str) for k in rename)):
+        raise TypeError(f"rename={rename!r}; expected a dict {{name_in_file: new_name}}, e.g. {{'default': 'cam_b'}}")
+    if expect is not None and not isinstance(expect, dict):
+        raise TypeError(f"expect={expect!r}; expected a dict like {{'mode': 'layerwise', 'm': 8}}")
+
+
+def _check_same_model(header: dict[str, Any], model_class: str, family: str, path: str | PathLike[str]) -> None:
+    """Refuse a file saved from another model class, or another backend family ("explicit" is no family)."""
+    saved_class, saved_family = header["model_class"], header.get("family", EXPLICIT)
+    families_differ = EXPLICIT not in (saved_family, family) and saved_family != family
+    if saved_class != model_class or families_differ:
+        raise ValueError(
+            f"{str(path)!r} was saved from a {saved_class} (family {saved_family!r}); this model is a "
+            f"{model_class} (family {family!r}). Tokens belong to the weights they were trained with: load "
+            "them into that model, or pass allow_other_model=True for a deliberate transfer (e.g. timm "
+            "DINOv2 -> Hugging Face DINOv2 of the same weights)"
+        )
 
 
 def _check_decoders(

@@ -48,6 +48,7 @@ __all__ = [
     "FORMAT_VERSION",
     "READABLE_VERSIONS",
     "TokenFileError",
+    "class_name",
     "read_metadata",
     "read_token_file",
     "write_token_file",
@@ -61,10 +62,16 @@ MAX_USER_METADATA = 2048  # bytes of JSON; keeps a file within payload + 4 KiB
 _MAX_HEADER = 1 << 20
 _DTYPES = {"F32": (torch.float32, 4), "F16": (torch.float16, 2), "BF16": (torch.bfloat16, 2), "F64": (torch.float64, 8)}
 _DTYPE_NAMES = {v[0]: k for k, v in _DTYPES.items()}
+_SET_DTYPES = sorted(str(v[0]).removeprefix("torch.") for v in _DTYPES.values())  # a set entry's "dtype"
 
 
 class TokenFileError(ValueError):
     """A file that is not a valid tokenadapt token file (corrupt, truncated, foreign)."""
+
+
+def class_name(obj: object) -> str:
+    """``module.QualName`` of `obj`'s class: the ``model_class`` a token file records and load compares."""
+    return f"{type(obj).__module__}.{type(obj).__qualname__}"
 
 
 def write_token_file(
@@ -264,22 +271,30 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
         header = json.loads(meta["tokenadapt"])
     except json.JSONDecodeError:
         raise TokenFileError(f"{path}: the tokenadapt metadata is not valid JSON") from None
+    if not isinstance(header, dict):
+        raise TokenFileError(f"{path}: the tokenadapt metadata is {_shape_of(header)}; expected a JSON object "
+                             "(the file is corrupt or was not written by tokenadapt)")
     required = {"format_version", "num_blocks", "dim", "sets", "model_class"}
-    if not isinstance(header, dict) or not required <= set(header):
-        raise TokenFileError(f"{path}: the tokenadapt metadata lacks {sorted(required - set(header or {}))}")
-    if header["format_version"] not in READABLE_VERSIONS:
+    if not required <= set(header):
+        raise TokenFileError(f"{path}: the tokenadapt metadata lacks {sorted(required - set(header))}")
+    version = header["format_version"]
+    if type(version) is not int or version not in READABLE_VERSIONS:
         raise TokenFileError(
-            f"{path}: format_version {header['format_version']!r}; this tokenadapt {__version__} reads "
+            f"{path}: format_version {version!r}; this tokenadapt {__version__} reads "
             f"versions {list(READABLE_VERSIONS)}. Upgrade tokenadapt"
         )
+    _check_fields(header, path)
     sets = header["sets"]
     if not isinstance(sets, dict) or not sets:
-        raise TokenFileError(f"{path}: the file describes no token sets")
+        raise TokenFileError(f"{path}: the tokenadapt metadata has sets={_short(sets)}; expected a non-empty JSON "
+                             "object {set name: config} (the file describes no token sets)")
     configs, has_tokens, decoders = {}, {}, {}
     for name, raw in sets.items():
         if not isinstance(raw, dict):
-            raise TokenFileError(f"{path}: set {name!r} config is not a JSON object")
+            raise TokenFileError(f"{path}: set {name!r} config is {_shape_of(raw)}; expected a JSON object")
         raw = dict(raw)
+        if raw.get("dtype", "float32") not in _SET_DTYPES:
+            raise TokenFileError(f"{path}: set {name!r} has dtype {raw['dtype']!r}; expected one of {_SET_DTYPES}")
         raw.pop("dtype", None)
         has_tokens[name] = raw.pop("tokens", True)
         decoders[name] = _parse_decoder(raw.pop("decoder", None), name, path)
@@ -290,10 +305,39 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
             cfg = TokenSetConfig.from_dict(raw)
         except (TypeError, ValueError) as err:
             raise TokenFileError(f"{path}: set {name!r} has an invalid config: {err}") from None
-        if cfg.name != name or cfg.dim != header["dim"] or cfg.num_blocks != header["num_blocks"]:
-            raise TokenFileError(f"{path}: set {name!r} config disagrees with the file header")
+        for key, want in (("name", name), ("dim", header["dim"]), ("num_blocks", header["num_blocks"])):
+            if getattr(cfg, key) != want:
+                raise TokenFileError(f"{path}: set {name!r} has {key}={getattr(cfg, key)!r} but the file header says "
+                                     f"{want!r} (corrupt metadata)")
         configs[name] = cfg
     return {**header, "sets": configs, "has_tokens": has_tokens, "decoders": decoders}
+
+
+def _check_fields(header: dict[str, Any], path: Path) -> None:
+    """The header's scalar fields have their types (``family``, ``tokenadapt_version``, ``user`` may be absent)."""
+    expected = {
+        "num_blocks": ("an int >= 1", lambda v: type(v) is int and v >= 1),
+        "dim": ("an int >= 1", lambda v: type(v) is int and v >= 1),
+        "model_class": ("a class name (a string)", lambda v: isinstance(v, str) and v != ""),
+        "family": ("a backend name (a string)", lambda v: isinstance(v, str)),
+        "tokenadapt_version": ("a version string", lambda v: isinstance(v, str)),
+        "user": ("a JSON object (the metadata given to save)", lambda v: v is None or isinstance(v, dict)),
+    }
+    for key, (what, ok) in expected.items():
+        if key in header and not ok(header[key]):
+            raise TokenFileError(f"{path}: the tokenadapt metadata has {key}={_short(header[key])}; expected {what} "
+                                 "(the file is corrupt or was not written by tokenadapt)")
+
+
+def _shape_of(value: object) -> str:
+    """What a JSON value is, for a message: ``a list [[1]]``, ``a number 5``."""
+    kinds = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", int: "a number", float: "a number"}
+    return "null" if value is None else f"{kinds.get(type(value), type(value).__name__)} {_short(value)}"
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _parse_decoder(raw: object, name: str, path: Path) -> DecoderConfig | None:

@@ -30,7 +30,7 @@ from torch import nn
 from .backends.registry import BlockSpec
 from .config import Init, Mode, TokenSetConfig
 from .decoder import DecoderAdapters, DecoderConfig
-from .io import write_token_file
+from .io import class_name, write_token_file
 from .patch import TokenForward, unpatch_block
 
 __all__ = ["ATTR", "CalibrationTokens", "get_calibration_tokens", "initial_values"]
@@ -69,7 +69,7 @@ class CalibrationTokens(nn.Module):
         # registered as submodules here, or they would appear twice in module trees.
         object.__setattr__(self, "_spec", spec)
         object.__setattr__(self, "_root", model)
-        self.model_class = f"{type(model).__module__}.{type(model).__qualname__}"
+        self.model_class = class_name(model)
         self._configs: dict[str, TokenSetConfig] = {}
         self._active: Active = None
         self._enabled = True
@@ -212,13 +212,14 @@ class CalibrationTokens(nn.Module):
                 raise ValueError(f"set {cfg.name!r} has a decoder adapter but the model has no decoder stages; "
                                  "pass decoder= (e.g. adapter.decoder_stages())")
             self.decoder.check_fits(decoder, f"set {cfg.name!r}")
-        if decoder is not None and self.decoder is not None:  # first: it validates its tensors before acting
+        ref = next(self._spec.blocks[0].parameters(), None)
+        device = ref.device if ref is not None else torch.device("cpu")
+        dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
+        # Allocated before anything changes: running out of memory here leaves the set out entirely.
+        param = None if data is None else nn.Parameter(data.to(device=device, dtype=dtype).clone())
+        if decoder is not None and self.decoder is not None:  # it validates its tensors before acting
             self.decoder.insert(cfg.name, decoder, decoder_tensors)
-        if data is not None:
-            ref = next(self._spec.blocks[0].parameters(), None)
-            device = ref.device if ref is not None else torch.device("cpu")
-            dtype = ref.dtype if ref is not None and ref.dtype.is_floating_point else torch.float32
-            param = nn.Parameter(data.to(device=device, dtype=dtype).clone())
+        if param is not None:
             self.register_parameter(_PARAM_PREFIX + cfg.name, param)
         else:
             self._tokenless.add(cfg.name)
@@ -230,10 +231,9 @@ class CalibrationTokens(nn.Module):
         """Remove set `name`; if it was active, no set is active afterwards."""
         self._check_known(name)
         del self._configs[name]
-        if name in self._tokenless:
-            self._tokenless.discard(name)
-        else:
+        if name not in self._tokenless:
             delattr(self, _PARAM_PREFIX + name)
+        self._tokenless.discard(name)
         active = self._active
         if active == name or (isinstance(active, tuple) and name in active):
             self._active = None

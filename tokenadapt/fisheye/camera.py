@@ -39,6 +39,9 @@ class Camera(abc.ABC):
         dtypes = [v.dtype for v in values.values() if isinstance(v, torch.Tensor) and v.is_floating_point()]
         self._params, self.batch_shape = broadcast_params(params, dtypes)
         self.width, self.height = width, height
+        for name, p in self._params.items():
+            if not bool(torch.isfinite(p.detach()).all()):
+                raise ValueError(f"{name}={p.detach().tolist()}; expected finite camera parameters (no NaN or inf)")
         for name in ("fx", "fy"):
             p = self._params[name].detach()
             if not bool(torch.isfinite(p).all() & (p > 0).all()):

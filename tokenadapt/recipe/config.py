@@ -12,8 +12,10 @@ checks every flag against torchrun's parser).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Literal, Union
 
 from tokenadapt._dataclass import strict_from_dict
 from tokenadapt.config import DEFAULT_M, Mode, check_token_options, normalize_layers
@@ -90,13 +92,17 @@ class TrainConfig:
     set_name: str = option("default", "name of the token set in the file")
 
     def __post_init__(self) -> None:
+        _check_types(self)
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}={value!r}; expected an int >= 1")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
             raise ValueError(f"num_workers={self.num_workers!r}; expected an int >= 0")
-        check_token_options(self.set_name, self.mode, self.m, "normal", self.init_std)
+        try:
+            check_token_options(self.set_name, self.mode, self.m, "normal", self.init_std)
+        except ValueError as err:  # the option is set_name here
+            raise ValueError(str(err).replace("name=", "set_name=", 1) if str(err).startswith("name=") else err) from None
         if self.layers is not None:
             normalize_layers(self.layers, None)  # types, emptiness, duplicates; the range once the model is known
         if self.loss not in LOSSES:
@@ -122,6 +128,8 @@ class TrainConfig:
                 f"axis_tilt={tuple(self.axis_tilt)!r} turns the fisheye away from the source, and z-depth changes "
                 "under that rotation; use loss_depth='raydist' (ray distance does not), or axis_tilt=(0, 0)")
         self._check_range("coeff_range", self.coeff_range, -math.inf, math.inf)
+        if not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas={tuple(self.betas)!r}; expected two Adam betas in [0, 1), e.g. (0.9, 0.999)")
         if len(self.size) != 2 or not all(isinstance(s, int) and s > 0 for s in self.size):
             raise ValueError(f"size={self.size!r}; expected (height, width) in pixels, e.g. (518, 518)")
 
@@ -147,3 +155,41 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         return strict_from_dict(cls, data, what="training options", tuples=_TUPLES)
+
+
+def _check_types(cfg: object) -> None:
+    """Every field of dataclass `cfg` holds its annotated type; the choices and ranges are checked after."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):  # type: ignore[arg-type]
+        value = getattr(cfg, f.name)
+        if not _fits(value, hints[f.name]):
+            raise ValueError(f"{f.name}={value!r}; expected {_expected(hints[f.name])}")
+
+
+def _fits(value: object, hint: Any) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        return True  # a choice: __post_init__ names the options
+    if origin in (Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if origin is tuple:
+        items = args[:1] * len(value) if isinstance(value, (tuple, list)) and args[-1] is Ellipsis else args
+        return isinstance(value, (tuple, list)) and len(value) == len(items) and all(map(_fits, value, items))
+    if hint in (int, float) and isinstance(value, bool):
+        return False
+    if hint is float:
+        return isinstance(value, (int, float)) and math.isfinite(value)
+    return isinstance(value, hint)
+
+
+def _expected(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_expected(a) for a in args)
+    if origin is tuple:
+        return ("a tuple" if args[-1] is Ellipsis else "a pair") + f" of {_PLURAL.get(args[0], args[0])}"
+    names = {type(None): "None", bool: "True or False", int: "an int", float: "a finite number", str: "a string"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+_PLURAL = {int: "ints", float: "finite numbers"}
