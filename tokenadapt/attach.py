@@ -80,7 +80,7 @@ def _undo_on_error(model: nn.Module, found: CalibrationTokens | BlockSpec) -> It
             manager = get_calibration_tokens(model)
             if manager is not None:
                 manager.remove()
-            for block in found.blocks:  # type: ignore[union-attr]
+            for block in found.blocks:
                 unpatch_block(block)
         else:
             for name in [n for n in existing.names if n not in names]:

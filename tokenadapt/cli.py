@@ -395,8 +395,10 @@ def describe_error(err: BaseException) -> tuple[int, str]:
     text = " ".join(str(err).split()) or type(err).__name__
     if isinstance(err, KeyboardInterrupt):
         return EXIT_STOPPED, "interrupted"
-    if isinstance(err, MemoryError) or type(err).__name__ == "OutOfMemoryError":
-        return EXIT_STOPPED, f"out of memory ({text.split('.')[0]}); lower --batch-size or --size"
+    cpu_oom = isinstance(err, RuntimeError) and "can't allocate memory" in text  # torch's CPU allocator
+    if isinstance(err, MemoryError) or type(err).__name__ == "OutOfMemoryError" or cpu_oom:
+        reason = "the CPU allocator refused" if cpu_oom else text.split(".")[0]
+        return EXIT_STOPPED, f"out of memory ({reason}); lower --batch-size or --size"
     if isinstance(err, TrainingError):
         return EXIT_STOPPED, text
     if isinstance(err, FileExistsError):

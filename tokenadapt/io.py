@@ -29,6 +29,7 @@ import json
 import math
 import os
 import struct
+from collections.abc import Callable
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -315,7 +316,7 @@ def _parse_tokenadapt_header(meta: dict[str, str], path: Path) -> dict[str, Any]
 
 def _check_fields(header: dict[str, Any], path: Path) -> None:
     """The header's scalar fields have their types (``family``, ``tokenadapt_version``, ``user`` may be absent)."""
-    expected = {
+    expected: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "num_blocks": ("an int >= 1", lambda v: type(v) is int and v >= 1),
         "dim": ("an int >= 1", lambda v: type(v) is int and v >= 1),
         "model_class": ("a class name (a string)", lambda v: isinstance(v, str) and v != ""),

@@ -125,12 +125,14 @@ def test_a_bug_says_so_and_debug_shows_the_traceback(world, capsys, monkeypatch)
 @pytest.mark.parametrize("error, code, text", [
     (KeyboardInterrupt(), 4, "interrupted"),
     (MemoryError(), 4, "out of memory (MemoryError); lower --batch-size or --size"),
+    (RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you "
+                  "tried to allocate 1536000000000 bytes."), 4, "out of memory (the CPU allocator refused); lower"),
     (PermissionError(13, "Permission denied", "/x/tokens.safetensors"), 3,
      "cannot use '/x/tokens.safetensors': Permission denied"),
     (ValueError("line one\n  line two"), 2, "line one line two"),
     (ImportError("install tokenadapt[hf]"), 2, "install tokenadapt[hf]"),
     (AttributeError("x"), 1, "unexpected AttributeError: x. This is likely a bug"),
-], ids=["interrupt", "memory", "permission", "multi-line", "missing extra", "bug"])
+], ids=["interrupt", "memory", "cpu allocator", "permission", "multi-line", "missing extra", "bug"])
 def test_each_error_type_has_its_code(error, code, text):
     got_code, got_text = describe_error(error)
     assert (got_code, got_text[: len(text)]) == (code, text)
