@@ -52,7 +52,8 @@ def test_file_is_self_describing(saved):
 def test_version_1_files_still_load(tmp_path):
     # A file as tokenadapt wrote it before decoder adapters: format_version 1, no "tokens"/"decoder" entries.
     values = torch.randn(2, 4, 48)
-    header = {"format_version": 1, "tokenadapt_version": "0.1.0", "model_class": "x.Y", "family": "timm",
+    header = {"format_version": 1, "tokenadapt_version": "0.1.0", "family": "timm",
+              "model_class": "timm.models.vision_transformer.VisionTransformer",
               "num_blocks": 3, "dim": 48, "user": {},
               "sets": {"old": {"name": "old", "mode": "layerwise", "layers": [0, 2], "m": 4, "dim": 48,
                                "num_blocks": 3, "init": "normal", "init_std": 0.02, "dtype": "float32"}}}
