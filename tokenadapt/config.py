@@ -24,17 +24,17 @@ DEFAULT_M = 8  # tokens per block (paper: 8); every default of ``m`` in the libr
 _NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
 
 
-def check_name(name: object) -> str:
-    """Return `name` if it is a valid token-set name, else raise.
+def check_name(name: object, option: str = "name") -> str:
+    """Return `name` if it is a valid token-set name, else raise naming `option` (the caller's keyword).
 
     >>> check_name("cam_b")
     'cam_b'
     """
     if not isinstance(name, str) or not _NAME_PATTERN.match(name):
         raise ValueError(
-            f"name={name!r} is not a valid token-set name; use letters, digits and "
+            f"{option}={name!r} is not a valid token-set name; use letters, digits and "
             "underscores, starting with a letter or underscore (at most 64 characters), "
-            "e.g. name='fisheye_a'"
+            f"e.g. {option}='fisheye_a'"
         )
     return name
 
@@ -82,7 +82,9 @@ def normalize_layers(layers: object, num_blocks: int | None) -> tuple[int, ...]:
     return tuple(sorted(out)) if num_blocks is not None else tuple(out)
 
 
-def check_token_options(name: object, mode: object, m: object, init: object, init_std: object) -> None:
+def check_token_options(
+    name: object, mode: object, m: object, init: object, init_std: object, name_option: str = "name"
+) -> None:
     """Validate the options of a token set that do not depend on the model.
 
     `TokenSetConfig` calls this, and so does every front end that takes these options
@@ -91,8 +93,10 @@ def check_token_options(name: object, mode: object, m: object, init: object, ini
     >>> check_token_options("a", "layerwise", 0, "normal", 0.02)
     Traceback (most recent call last):
     ValueError: m=0; expected an int >= 1 (tokens per block)
+
+    `name_option` is the keyword the caller's user wrote the name under (``TrainConfig``: ``set_name``).
     """
-    check_name(name)
+    check_name(name, name_option)
     if mode not in MODES:
         raise ValueError(f"mode={mode!r} is not a mode; use one of {list(MODES)}")
     if init not in INITS:

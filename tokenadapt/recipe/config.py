@@ -99,10 +99,7 @@ class TrainConfig:
                 raise ValueError(f"{name}={value!r}; expected an int >= 1")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
             raise ValueError(f"num_workers={self.num_workers!r}; expected an int >= 0")
-        try:
-            check_token_options(self.set_name, self.mode, self.m, "normal", self.init_std)
-        except ValueError as err:  # the option is set_name here
-            raise ValueError(str(err).replace("name=", "set_name=", 1) if str(err).startswith("name=") else err) from None
+        check_token_options(self.set_name, self.mode, self.m, "normal", self.init_std, name_option="set_name")
         if self.layers is not None:
             normalize_layers(self.layers, None)  # types, emptiness, duplicates; the range once the model is known
         if self.loss not in LOSSES:
