@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .backends.registry import BlockSpec, explicit_spec, resolve_blocks
+from .backends.registry import EXPLICIT, BlockSpec, explicit_spec, resolve_blocks
 from .config import DEFAULT_M, Init, Mode, TokenSetConfig
 from .decoder import DecoderAdapters, DecoderConfig, DecoderKind
 from .io import DECODER_PREFIX, class_name, read_token_file
@@ -25,8 +25,6 @@ from .patch import patch_block, patched_forward, unpatch_block
 from .tokens import ATTR, CalibrationTokens, get_calibration_tokens, initial_values
 
 __all__ = ["add_calibration_tokens", "attach", "load_calibration_tokens", "prepare"]
-
-EXPLICIT = "explicit"  # the family `explicit_spec` records for blocks= (no backend vouches for the model)
 
 
 def prepare(model: nn.Module, blocks: Sequence[nn.Module] | None, dim: int | None) -> CalibrationTokens | BlockSpec:

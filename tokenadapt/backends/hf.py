@@ -56,6 +56,7 @@ from .registry import (
     Backend,
     BlockSpec,
     infer_dim,
+    library_class_name,
     register_backend,
     reject_split,
     reject_tensor_args,
@@ -106,11 +107,8 @@ _WINDOWED = {"SwinLayer", "Swinv2Layer", "DonutSwinLayer", "MaskFormerSwinLayer"
 
 
 def _library_name(model: nn.Module) -> str | None:
-    """The name of the model's transformers class: its own, or the nearest base's for a user's subclass."""
-    for klass in type(model).__mro__:
-        if klass.__module__.startswith("transformers.models."):
-            return klass.__name__
-    return None
+    """The name of the model's transformers model class (its own, or a user's subclass's base)."""
+    return library_class_name(model, "transformers.models")
 
 
 def _is_hf(model: nn.Module) -> bool:

@@ -93,6 +93,16 @@ class Backend:
 
 _BACKENDS: dict[str, Backend] = {}
 HOOK = "calibration_token_blocks"  # a model's own answer to "where are your blocks?"
+EXPLICIT = "explicit"  # the family of blocks given by hand (`explicit_spec`): no backend vouches for the model
+
+
+def library_class_name(model: nn.Module, package: str) -> str | None:
+    """The name of `model`'s class from a module under `package` (e.g. ``"timm"``): its own, or the
+    nearest base's for a user's subclass; None if no class in its MRO comes from there."""
+    for klass in type(model).__mro__:
+        if klass.__module__.startswith(package + "."):
+            return klass.__name__
+    return None
 
 
 def register_backend(backend: Backend) -> Backend:
@@ -247,4 +257,4 @@ def explicit_spec(blocks: object, dim: int | None) -> BlockSpec:
         raise ValueError("blocks lists the same module twice; list each transformer block once")
     if dim is None:
         dim = infer_dim(items)
-    return BlockSpec(items, int(dim), "explicit")
+    return BlockSpec(items, int(dim), EXPLICIT)

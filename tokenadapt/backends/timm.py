@@ -29,6 +29,7 @@ from .registry import (
     Backend,
     BlockSpec,
     infer_dim,
+    library_class_name,
     register_backend,
     reject_split,
     reject_tensor_args,
@@ -78,11 +79,8 @@ _WINDOWED = {"SwinTransformer", "SwinTransformerV2", "SwinTransformerV2Cr", "Hie
 
 
 def _library_name(model: nn.Module) -> str | None:
-    """The name of the model's timm class: its own, or the nearest base's for a user's subclass."""
-    for klass in type(model).__mro__:
-        if klass.__module__.startswith("timm."):
-            return klass.__name__
-    return None
+    """The name of the model's timm class (its own, or a user's subclass's base)."""
+    return library_class_name(model, "timm")
 
 
 def _is_timm(model: nn.Module) -> bool:
