@@ -61,12 +61,13 @@ def _dpt_decoder_stages(neck: nn.Module, head: nn.Module) -> list[nn.Module]:
     return stages
 
 
-def _dpt_head_defaults(model: nn.Module, kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Depth Anything / Prompt Depth Anything: patch size, ImageNet normalization, metric or relative."""
-    config = model.config
-    kwargs.setdefault("patch_size", _patch(config.patch_size))
-    kwargs.setdefault("mean", IMAGENET_MEAN)
-    kwargs.setdefault("std", IMAGENET_STD)
+def _defaults(model: nn.Module, kwargs: dict[str, Any], patch: Any, norm: tuple[float, float, float] | None) -> dict[str, Any]:
+    """Check the backend accepts `model` (refusing a backbone that cannot take tokens, naming why),
+    then fill the adapter's defaults: patch size and input normalization (None: ImageNet's)."""
+    resolve_blocks(model)
+    kwargs.setdefault("patch_size", _patch(patch))
+    kwargs.setdefault("mean", norm or IMAGENET_MEAN)
+    kwargs.setdefault("std", norm or IMAGENET_STD)
     return kwargs
 
 
@@ -86,8 +87,7 @@ class DepthAnythingAdapter(DepthAdapter):
 
     @classmethod
     def from_model(cls, model: nn.Module, **kwargs: Any) -> DepthAnythingAdapter:
-        resolve_blocks(model)  # refuses a backbone that cannot take tokens, naming why
-        kwargs = _dpt_head_defaults(model, kwargs)
+        kwargs = _defaults(model, kwargs, model.config.patch_size, None)
         if kwargs.get("output_kind") is None:
             metric = getattr(model.config, "depth_estimation_type", "relative") == "metric"
             kwargs["output_kind"] = "depth" if metric else "disparity"
@@ -120,11 +120,7 @@ class DPTAdapter(DepthAdapter):
             patch = backbone.patch_size
         else:
             patch = config.patch_size
-        resolve_blocks(model)
-        kwargs.setdefault("patch_size", _patch(patch))
-        kwargs.setdefault("mean", _HALF)
-        kwargs.setdefault("std", _HALF)
-        return cls(model, **kwargs)
+        return cls(model, **_defaults(model, kwargs, patch, _HALF))
 
     def decoder_stages(self) -> list[nn.Module]:
         return _dpt_decoder_stages(self.model.neck, self.model.head)
@@ -168,8 +164,7 @@ class PromptDepthAnythingAdapter(DepthAdapter):
 
     @classmethod
     def from_model(cls, model: nn.Module, **kwargs: Any) -> PromptDepthAnythingAdapter:
-        resolve_blocks(model)
-        return cls(model, **_dpt_head_defaults(model, kwargs))
+        return cls(model, **_defaults(model, kwargs, model.config.patch_size, None))
 
     def decoder_stages(self) -> list[nn.Module]:
         return _dpt_decoder_stages(self.model.neck, self.model.head)
@@ -191,11 +186,7 @@ class ZoeDepthAdapter(DepthAdapter):
 
     @classmethod
     def from_model(cls, model: nn.Module, **kwargs: Any) -> ZoeDepthAdapter:
-        resolve_blocks(model)
-        kwargs.setdefault("patch_size", _patch(model.config.backbone_config.patch_size))
-        kwargs.setdefault("mean", _HALF)
-        kwargs.setdefault("std", _HALF)
-        return cls(model, **kwargs)
+        return cls(model, **_defaults(model, kwargs, model.config.backbone_config.patch_size, _HALF))
 
     def decoder_stages(self) -> list[nn.Module]:
         return _dpt_decoder_stages(self.model.neck, self.model.relative_head)
