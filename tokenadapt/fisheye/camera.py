@@ -44,7 +44,7 @@ class Camera(abc.ABC):
                 raise ValueError(f"{name}={p.detach().tolist()}; expected finite camera parameters (no NaN or inf)")
         for name in ("fx", "fy"):
             p = self._params[name].detach()
-            if not bool(torch.isfinite(p).all() & (p > 0).all()):
+            if not bool((p > 0).all()):  # finite: checked above for every parameter
                 raise ValueError(f"{name}={p.tolist()}; expected finite focal lengths > 0 in pixels")
 
     def __getattr__(self, name: str) -> torch.Tensor:

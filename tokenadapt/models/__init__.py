@@ -20,11 +20,11 @@ __all__ = [
     "GenericAdapter",
     "OutputKind",
     "PromptDepthAnythingAdapter",
+    "ZoeDepthAdapter",
     "adapter_for",
     "as_adapter",
     "load_depth_model",
     "nearest_valid_sizes",
     "register_adapter",
     "registered_adapters",
-    "ZoeDepthAdapter",
 ]
