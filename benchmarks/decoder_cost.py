@@ -54,8 +54,7 @@ def attacher(adapter, kind: str, m: int = 8, rank: int = 4):
         decoder = {} if kind == "tokens" else dict(decoder=adapter.decoder_stages(), decoder_kind=kind, decoder_rank=rank)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)  # PEFT draws LoRA's A from the global generator
-            tokens = ta.add_calibration_tokens(adapter.model, m=m, blocks=adapter.blocks,
-                                               generator=torch.Generator().manual_seed(0), **decoder)
+            tokens = ta.add_calibration_tokens(adapter.model, m=m, generator=torch.Generator().manual_seed(0), **decoder)
             with torch.no_grad():  # away from the identity init (scale 1, shift 0; LoRA's B = 0)
                 for p in tokens.decoder.parameters_of("default") if tokens.decoder is not None else []:
                     p.add_(0.05 * torch.randn(p.shape).to(p))

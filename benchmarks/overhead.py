@@ -132,7 +132,7 @@ class Variants:
     def __init__(self, adapter, m: int, attach=None) -> None:
         self.adapter, self.m, self.tokens = adapter, m, None
         self.attach = attach or (lambda: ta.add_calibration_tokens(
-            adapter.model, m=m, blocks=adapter.blocks, generator=torch.Generator().manual_seed(0)))
+            adapter.model, m=m, generator=torch.Generator().manual_seed(0)))
 
     def set(self, variant: str) -> None:
         if variant == "base":
@@ -226,7 +226,7 @@ def device_pair(spec: dict[str, Any] | str, device: str | torch.device, m: int =
     Two copies, not one switched by `tokens.remove()`: a compiled model would recompile on every switch.
     """
     base, tok = build(spec, device=device), build(spec, device=device)
-    tokens = ta.add_calibration_tokens(tok.model, m=m, blocks=tok.blocks, generator=torch.Generator().manual_seed(0))
+    tokens = ta.add_calibration_tokens(tok.model, m=m, generator=torch.Generator().manual_seed(0))
     return base, tok, tokens
 
 
