@@ -200,7 +200,7 @@ def main() -> None:
         for name in [v for v in args.variants if v not in done]:
             variant, overrides = VARIANTS[name]
             t0 = time.perf_counter()
-            raw[str(seed)][name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
+            done[name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
             json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
     cfg = replace(cfg, seed=0)
