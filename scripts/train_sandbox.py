@@ -19,6 +19,7 @@ import torch
 
 from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import default_weights_path
+from tokenadapt_lab.augment import AugmentConfig
 from tokenadapt_lab.sandbox_train import SandboxTrainConfig, train_sandbox
 
 
@@ -38,10 +39,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the shipped model's)")
     parser.add_argument("--depth", type=int, default=None, help="ViT blocks (default: the shipped model's)")
     parser.add_argument("--heads", type=int, default=None, help="attention heads")
+    parser.add_argument("--augment", action="store_true",
+                        help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
+                             "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
     parser.add_argument("--out", type=Path, default=default_weights_path(), help="weights file (default %(default)s)")
     args = parser.parse_args(argv)
+    for name in ("steps", "train_images", "batch_size", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
 
     torch.set_num_threads(args.threads)
     families = None
@@ -54,10 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         depth = args.depth or model.depth
         model = dataclasses.replace(model, embed_dim=args.embed_dim or model.embed_dim, depth=depth,
                                     num_heads=args.heads or model.num_heads,
-                                    taps=tuple(round((i + 1) * depth / 4) - 1 for i in range(4)))
+                                    taps=tuple(max(0, (i + 1) * depth // 4 - 1) for i in range(4)))
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, seed=args.seed, families=families,
-                              pinhole_fov_range=tuple(args.fov_range), model=model)
+                              pinhole_fov_range=tuple(args.fov_range), model=model,
+                              augment=AugmentConfig() if args.augment else None)
     t0 = time.time()
     _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out)
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "

@@ -319,8 +319,8 @@ def _check_same_model(header: dict[str, Any], model_class: str, family: str, pat
         raise ValueError(
             f"{str(path)!r} was saved from a {saved_class} (family {saved_family!r}); this model is a "
             f"{model_class} (family {family!r}). Tokens belong to the weights they were trained with: load "
-            "them into that model, or pass allow_other_model=True for a deliberate transfer (e.g. timm "
-            "DINOv2 -> Hugging Face DINOv2 of the same weights)"
+            "them into that model, or pass allow_other_model=True (CLI: --allow-other-model) for a deliberate "
+            "transfer (e.g. timm DINOv2 -> Hugging Face DINOv2 of the same weights)"
         )
 
 

@@ -166,6 +166,8 @@ def _eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
     p.add_argument("--data", default=None, help="dataset folder (images/, depth/, optional masks/, dataset.json)")
     p.add_argument("--tokens", nargs="*", default=None, help="token files to compare with the base model")
+    p.add_argument("--allow-other-model", action="store_true",
+                   help="load token files saved from another model class or backend family (a deliberate transfer)")
     p.add_argument("--out", default=None, help="write results.json, results.md and figures here")
     p.add_argument("--depth", choices=DEPTHS, default=None,
                    help="compare ray distance or z-depth (default: ray distance for a fisheye camera, else z-depth)")
@@ -195,6 +197,8 @@ def _predict_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder")
     p.add_argument("--out", required=True)
     p.add_argument("--tokens", default=None, help="a token file (omit for the base model)")
+    p.add_argument("--allow-other-model", action="store_true",
+                   help="load token files saved from another model class or backend family (a deliberate transfer)")
     p.add_argument("--size", type=_size, default=None)
     p.add_argument("--device", default=None)
 
@@ -351,7 +355,8 @@ def _eval(args: argparse.Namespace) -> int:
     device = _device(args.device)
     data = dataset_from_args(args) if args.dataset is not None else DepthDataset(args.data)
     check_token_files(args.tokens)  # every input checked before the model loads
-    report = evaluate(_load_model(args.model, device), data, tokens=args.tokens, out_dir=args.out, depth=args.depth,
+    report = evaluate(_load_model(args.model, device), data, tokens=args.tokens,
+                      allow_other_model=args.allow_other_model, out_dir=args.out, depth=args.depth,
                       alignment=args.alignment, protocol=args.protocol,
                       angle_bins=None if args.angle_bins is None else tuple(args.angle_bins),
                       max_angle=args.max_angle, legacy=args.legacy, depth_cap=args.depth_cap,
@@ -369,7 +374,8 @@ def _predict(args: argparse.Namespace) -> int:
     device = _device(args.device)
     plan_outputs(args.inputs, args.out)  # every input checked before the model loads
     check_token_files(args.tokens)
-    written = predict(_load_model(args.model, device), args.inputs, args.out, tokens=args.tokens, size=args.size)
+    written = predict(_load_model(args.model, device), args.inputs, args.out, tokens=args.tokens, size=args.size,
+                      allow_other_model=args.allow_other_model)
     print(f"wrote {len(written)} depth maps to {args.out}")
     return EXIT_OK
 

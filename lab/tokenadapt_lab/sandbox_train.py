@@ -2,7 +2,7 @@
 
 The recipe renders a fixed training set once (rendering every step would cost more than the
 model), then runs AdamW with warm-up and cosine decay on random, horizontally flipped
-batches. Everything is seeded, so the same config reproduces the same weights on the same
+batches (with ``augment``, also photometric jitter and zoom: ``tokenadapt_lab.augment``). Everything is seeded, so the same config reproduces the same weights on the same
 machine and library versions.
 """
 
@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from tokenadapt.recipe import fit_scale_shift, mean_scores, score_batch
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
+from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
 __all__ = ["SandboxTrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
 
@@ -42,6 +43,7 @@ class SandboxTrainConfig:
     warmup: int = 150
     grad_weight: float = 0.5  # weight of the multi-scale gradient-matching term
     log_every: int = 250
+    augment: AugmentConfig | None = None  # photometric jitter + zoom (tokenadapt_lab.augment); None: flips only
     model: SandboxConfig = SandboxConfig()
 
     def to_dict(self) -> dict[str, Any]:
@@ -145,6 +147,8 @@ def train_sandbox(
         images = torch.where(flip[:, None, None, None], images.flip(-1), images)
         depth = torch.where(flip[:, None, None], depth.flip(-1), depth)
         mask = torch.where(flip[:, None, None], mask.flip(-1), mask)
+        if cfg.augment is not None:
+            images, depth, mask = augment_batch(images, depth, mask, cfg.augment, gen)
         gt = normalized_disparity(depth, mask)
         for group in opt.param_groups:
             group["lr"] = lr_at(step)

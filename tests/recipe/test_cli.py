@@ -130,3 +130,36 @@ def test_the_readme_torchrun_line_runs_on_two_processes(tmp_path):
     assert header["sets"]["default"].m == 8
     assert len(re.findall(r"train: +0%", out.stderr)) == 1  # one progress bar (rank 0), not one per rank
     assert len(re.findall(r"Loading weights: +0%", out.stderr)) <= 1
+
+
+def test_a_token_file_for_another_model_is_refused_by_eval_and_predict_unless_allowed(tmp_path, capsys):
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    model_dir = tmp_path / "model"
+    adapter = tiny_depth_anything()
+    adapter.model.save_pretrained(model_dir)
+    write_dataset(tmp_path / "data", n=2, size=(28, 28))
+    ta.add_calibration_tokens(adapter.model, m=2).save(tmp_path / "own.safetensors")
+    with safe_open(tmp_path / "own.safetensors", "pt") as fh:
+        meta = dict(fh.metadata())
+    header = json.loads(meta["tokenadapt"])
+    meta["tokenadapt"] = json.dumps({**header, "model_class": "someone.else.OtherModel"})  # same blocks, other model
+    save_file(load_file(tmp_path / "own.safetensors"), tmp_path / "other.safetensors", metadata=meta)
+    before = (tmp_path / "other.safetensors").read_bytes()
+
+    commands = {
+        "eval": ["eval", "--model", str(model_dir), "--data", str(tmp_path / "data"), "--tokens",
+                 str(tmp_path / "other.safetensors")],
+        "predict": ["predict", str(tmp_path / "data" / "images"), "--model", str(model_dir), "--out",
+                    str(tmp_path / "pred"), "--tokens", str(tmp_path / "other.safetensors")],
+    }
+    for argv in commands.values():
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "someone.else.OtherModel" in err and "--allow-other-model" in err and "Traceback" not in err
+    assert not (tmp_path / "pred").exists() or not list((tmp_path / "pred").glob("*.npy"))
+    for argv in commands.values():
+        assert main([*argv, "--allow-other-model"]) == 0
+    assert len(list((tmp_path / "pred").glob("*.npy"))) == 2
+    assert (tmp_path / "other.safetensors").read_bytes() == before

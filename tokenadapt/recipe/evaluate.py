@@ -185,6 +185,7 @@ def evaluate(
     data: str | os.PathLike[str] | Dataset,
     *,
     tokens: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | None = None,
+    allow_other_model: bool = False,
     out_dir: str | os.PathLike[str] | None = None,
     depth: Depth | None = None,
     alignment: str | None = None,
@@ -209,6 +210,8 @@ def evaluate(
             same items.
         tokens: token file(s); each is loaded, scored and removed again. A model that already
             carries tokens is scored as ``base`` (tokens disabled) and ``+tokens`` (as it is).
+        allow_other_model: load token files saved from another model class or backend family
+            (a deliberate transfer; see ``load_calibration_tokens``).
         out_dir: where ``metrics.json``, ``metrics.md`` and ``figures/`` go; ``None`` writes nothing.
         depth: ``"raydist"`` or ``"zdepth"``; ``None`` = ray distance for a fisheye camera, z-depth
             for a pinhole, the ground truth's form when dataset.json has no camera.
@@ -276,7 +279,7 @@ def evaluate(
     if attached:
         run("+tokens")
     for name, file in zip(_variant_names(files), files):
-        with with_token_file(adapter, file):
+        with with_token_file(adapter, file, allow_other_model):
             run(name)
     if "rectify" in baselines:
         from tokenadapt.recipe.baselines import RectifyPredictor

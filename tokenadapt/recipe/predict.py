@@ -140,6 +140,7 @@ def predict(
     out_dir: str | os.PathLike[str],
     *,
     tokens: str | os.PathLike[str] | None = None,
+    allow_other_model: bool = False,
     size: tuple[int, int] | None = None,
     device: torch.device | str | None = None,
     cmap: str = "magma",
@@ -153,6 +154,7 @@ def predict(
         out_dir: where the outputs go; created if needed.
         tokens: a token file to load for the run (removed afterwards); ``None`` runs the model
             as it is (the base model, or with the tokens it already carries).
+        allow_other_model: load a token file saved from another model class or backend family.
         size: run the model at this ``(h, w)``; ``None`` uses each image's nearest valid size.
         device: run on this device (the model is moved there).
         cmap: matplotlib colormap of the PNGs.
@@ -174,7 +176,7 @@ def predict(
     if device is not None:
         adapter.model.to(device)
     records = []
-    with with_token_file(adapter, token_file[0]) if token_file else contextlib.nullcontext(), torch.no_grad():
+    with with_token_file(adapter, token_file[0], allow_other_model) if token_file else contextlib.nullcontext(), torch.no_grad():
         for file, name in files:
             try:
                 image = load_image(file)

@@ -28,8 +28,11 @@ def base_model(adapter: DepthAdapter) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iterator[Any]:
-    """Inside: the model with the tokens of ``path`` loaded; afterwards they are removed again."""
+def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str], allow_other_model: bool = False) -> Iterator[Any]:
+    """Inside: the model with the tokens of ``path`` loaded; afterwards they are removed again.
+
+    ``allow_other_model``: load a file saved from another model class (see ``load_calibration_tokens``).
+    """
     if _attached(adapter) is not None:
         raise ValueError(
             f"cannot load {str(path)!r}: the model already carries calibration tokens; call "
@@ -37,7 +40,8 @@ def with_token_file(adapter: DepthAdapter, path: str | os.PathLike[str]) -> Iter
         )
     # No blocks=: the backends find them, as when the file was written (files recorded "explicit"
     # before the recipe stopped passing blocks= hold the same blocks, and load the same).
-    tokens = load_calibration_tokens(adapter.model, path, decoder=adapter.decoder_stages() or None)
+    tokens = load_calibration_tokens(adapter.model, path, decoder=adapter.decoder_stages() or None,
+                                     allow_other_model=allow_other_model)
     try:
         yield tokens
     finally:

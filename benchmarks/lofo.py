@@ -1,0 +1,156 @@
+"""Leave-one-family-out: train a sandbox without each scene family, score it on the family it never saw.
+
+    python benchmarks/lofo.py --out runs/lofo --jobs 2 -- --augment --fov-range 40 100 --steps 2000 \\
+        --train-images 6000 --embed-dim 128 --depth 8 --heads 2
+    python benchmarks/lofo.py --out runs/lofo --families terrain clutter --reference runs/all.safetensors -- ...
+
+For each family F it trains ``scripts/train_sandbox.py --hold-out F --out OUT/lofo_F.safetensors``
+plus the arguments after ``--`` (skipped when that file exists: the runs are cached, and a run
+interrupted half-way leaves no file, because the trainer writes atomically), ``--jobs`` of them
+at a time with one thread each. Then it scores each model on renders of the family it never saw,
+exactly as ``benchmarks/zero_shot.py`` does (ray-distance AbsRel / delta1 after alignment on
+inverse ray distance, against the two image-independent priors fitted on the truth), and with
+``--reference`` also a model that *did* train on F (the in-distribution reference: how much of
+the prior's margin holding F out costs). A family passes the bar when the model is at or below
+0.8x both priors. The table goes to stdout and ``OUT/lofo.md``, every number to ``OUT/lofo.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from zero_shot import CREDIBLE, score_family
+
+REPO = Path(__file__).resolve().parents[1]
+TRAINER = REPO / "scripts" / "train_sandbox.py"
+
+
+def weights_for(out: Path, family: str) -> Path:
+    return out / f"lofo_{family}.safetensors"
+
+
+def train_missing(families: list[str], out: Path, train_args: list[str], jobs: int) -> dict[str, float]:
+    """Train the hold-out models that ``out`` lacks, ``jobs`` at a time; wall seconds per family trained."""
+    todo = [f for f in families if not weights_for(out, f).exists()]
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "lab"), os.environ.get("PYTHONPATH", "")])}
+    running: dict[str, tuple[subprocess.Popen, float]] = {}
+    seconds: dict[str, float] = {}
+    while todo or running:
+        while todo and len(running) < jobs:
+            family = todo.pop(0)
+            log = open(out / f"lofo_{family}.log", "w")  # noqa: SIM115 - closed with the process below
+            cmd = [sys.executable, str(TRAINER), "--hold-out", family, "--out", str(weights_for(out, family)),
+                   "--threads", "1", *train_args]
+            print(f"training without {family}: {' '.join(cmd[1:])}", flush=True)
+            running[family] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
+            running[family][0].log = log  # type: ignore[attr-defined]
+        time.sleep(1)
+        for family, (proc, start) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            proc.log.close()  # type: ignore[attr-defined]
+            del running[family]
+            if proc.returncode != 0:
+                for other, _ in running.values():
+                    other.terminate()
+                tail = (out / f"lofo_{family}.log").read_text().splitlines()[-5:]
+                raise SystemExit(f"training without {family} failed (exit {proc.returncode}); its log ends:\n"
+                                 + "\n".join(tail))
+            seconds[family] = time.time() - start
+            print(f"trained without {family} in {seconds[family]:.0f} s", flush=True)
+    return seconds
+
+
+def score(families: list[str], out: Path, reference: Path | None, n: int, fov: float, fisheye: list[float],
+          seed: int, max_depth: float) -> dict[str, dict]:
+    """Per family and lens: the hold-out model, the priors and (optionally) the reference model."""
+    from tokenadapt.fisheye import KannalaBrandt, Pinhole
+    from tokenadapt.synthetic import load_sandbox_model
+
+    lenses = {f"pinhole {fov:g}": Pinhole.from_fov(fov, 64, 64)}
+    lenses.update({f"KB {f:g}": KannalaBrandt.equidistant(f, 64, 64) for f in fisheye})
+    ref = load_sandbox_model(reference) if reference is not None else None
+    results: dict[str, dict] = {}
+    for family in families:
+        model = load_sandbox_model(weights_for(out, family))
+        results[family] = {}
+        for lens, camera in lenses.items():
+            row = score_family(model, family, camera, n, seed, max_depth)
+            if ref is not None:
+                row["reference"] = score_family(ref, family, camera, n, seed, max_depth)["model"]
+            results[family][lens] = row
+    return results
+
+
+def table(results: dict[str, dict]) -> str:
+    """Markdown: per family and lens, AbsRel / delta1 and the ratios to the priors."""
+    has_ref = any("reference" in r for lenses in results.values() for r in lenses.values())
+    head = "| held-out family | lens | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible |"
+    rule = "|---|---|---|---|---|---|---|---|"
+    if has_ref:
+        head, rule = head + " reference (trained on it) / (a), / (b) |", rule + "---|"
+    lines = [head, rule]
+    for family, lenses in results.items():
+        for lens, r in lenses.items():
+            m, a, b = r["model"], r["ramp"], r["mean map"]
+            ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
+            cells = [family, lens, f"{m['abs_rel']:.3f} / {m['delta1']:.3f}", f"{a['abs_rel']:.3f} / {a['delta1']:.3f}",
+                     f"{b['abs_rel']:.3f} / {b['delta1']:.3f}", f"{ra:.2f}", f"{rb:.2f}",
+                     "yes" if max(ra, rb) <= CREDIBLE else "no"]
+            if has_ref:
+                ref = r.get("reference")
+                cells.append("" if ref is None else
+                             f"{ref['abs_rel'] / a['abs_rel']:.2f}, {ref['abs_rel'] / b['abs_rel']:.2f}")
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    train_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="folder of the hold-out models, logs and results")
+    parser.add_argument("--families", nargs="+", default=None, help="families to hold out (default: every one)")
+    parser.add_argument("--jobs", type=int, default=1, help="trainings at a time, one thread each (default 1)")
+    parser.add_argument("--reference", type=Path, default=None, help="a model trained on every family, scored too")
+    parser.add_argument("--n", type=int, default=128, help="test renders per family and lens (default %(default)s)")
+    parser.add_argument("--fov", type=float, default=70.0, help="pinhole horizontal FOV (default %(default)s)")
+    parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
+    parser.add_argument("--seed", type=int, default=777, help="test-set seed (default %(default)s, as zero_shot.py)")
+    parser.add_argument("--max-depth", type=float, default=80.0)
+    args = parser.parse_args(own)
+
+    from tokenadapt.synthetic.scenes import FAMILIES
+
+    families = args.families or list(FAMILIES)
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        parser.error(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
+    if args.jobs < 1:
+        parser.error(f"--jobs {args.jobs}; expected at least 1")
+    if args.reference is not None and not args.reference.is_file():
+        parser.error(f"--reference {str(args.reference)!r} does not exist; pass a file written by train_sandbox.py")
+    if any(a.startswith("--hold-out") or a.startswith("--out") or a == "--families" for a in train_args):
+        parser.error("the arguments after -- go to every training; --hold-out, --out and --families are set per family")
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    seconds = train_missing(families, args.out, train_args, args.jobs)
+    results = score(families, args.out, args.reference, args.n, args.fov, args.fisheye, args.seed, args.max_depth)
+    text = table(results)
+    print(text)
+    (args.out / "lofo.md").write_text(f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n")
+    (args.out / "lofo.json").write_text(json.dumps({"argv": argv, "train_seconds": seconds, "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

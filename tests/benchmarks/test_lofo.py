@@ -1,0 +1,53 @@
+"""benchmarks/lofo.py: hold-out trainings (cached), scored against the priors on the family left out."""
+
+import json
+
+import lofo
+import pytest
+
+TINY = ["--steps", "2", "--train-images", "8", "--embed-dim", "32", "--depth", "2", "--heads", "2"]
+
+
+def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, capsys):
+    out = tmp_path / "lofo"
+    base = ["--out", str(out), "--families", "room", "street", "--n", "4"]
+    assert lofo.main([*base, "--jobs", "2", "--fisheye", "160", "--", *TINY]) == 0
+    saved = json.loads((out / "lofo.json").read_text())
+    assert set(saved["train_seconds"]) == {"room", "street"}
+    for family in ("room", "street"):
+        assert lofo.weights_for(out, family).is_file()
+        assert set(saved["results"][family]) == {"pinhole 70", "KB 160"}
+        row = saved["results"][family]["pinhole 70"]
+        assert row["model"]["images"] == 4 and row["ramp"]["abs_rel"] > 0
+    from safetensors import safe_open
+    with safe_open(str(lofo.weights_for(out, "room")), "pt") as fh:
+        families = json.loads(fh.metadata()["extra"])["recipe"]["families"]
+    assert "room" not in families and "street" in families  # trained without the family it is scored on
+    text = (out / "lofo.md").read_text()
+    assert "| room | pinhole 70 |" in text and "credible" in text
+
+    stamp = lofo.weights_for(out, "room").stat().st_mtime_ns
+    ref = lofo.weights_for(out, "street")
+    assert lofo.main([*base, "--reference", str(ref), "--", *TINY]) == 0  # cached: no training
+    again = json.loads((out / "lofo.json").read_text())
+    assert again["train_seconds"] == {} and lofo.weights_for(out, "room").stat().st_mtime_ns == stamp
+    assert "reference" in again["results"]["room"]["pinhole 70"]
+    assert "reference (trained on it)" in (out / "lofo.md").read_text()
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--families", "nope"], "not scene families"),
+    (["--jobs", "0"], "at least 1"),
+    (["--reference", "missing.safetensors"], "does not exist"),
+    (["--", "--hold-out", "room"], "set per family"),
+])
+def test_bad_arguments_are_refused_before_any_training(tmp_path, argv, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        lofo.main(["--out", str(tmp_path / "o"), *argv])
+    assert info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_failed_training_stops_with_its_log(tmp_path):
+    with pytest.raises(SystemExit, match="training without room failed"):
+        lofo.main(["--out", str(tmp_path / "o"), "--families", "room", "--", "--steps", "0"])
