@@ -65,11 +65,40 @@ def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor
     return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"]}  # scored images
 
 
-def score_family(model, family: str, camera, n: int, seed: int, max_depth: float) -> dict:
-    """Model and both priors on ``n`` renders of ``family`` through ``camera``."""
+def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> dict[str, torch.Tensor]:
+    """The renders of ``SyntheticDepthDataset(family, camera, n, seed)`` with every surface's texture
+    world size multiplied by its own factor, log-uniform in ``[exp(-jitter), exp(jitter)]``: the same
+    scenes, but a texture's size no longer says how far away it is."""
+    import dataclasses
+
+    from tokenadapt.synthetic import SyntheticDepthDataset
+    from tokenadapt.synthetic.raycast import camera_rays, render
+    from tokenadapt.synthetic.scenes import sample_scene
+
+    data = SyntheticDepthDataset(family, camera, n, seed=seed)
+    rays, ray_valid = camera_rays(camera)
+    gen = torch.Generator().manual_seed(seed)
+    images, raydists = [], []
+    for i in range(n):
+        scene = sample_scene(family, data.scene_seed(i))
+        k = scene.material_tint.shape[0]
+        factor = torch.exp((2 * torch.rand(k, generator=gen) - 1) * jitter)  # (K,)
+        scale = factor if scene.material_scale is None else scene.material_scale * factor
+        out = render(dataclasses.replace(scene, material_scale=scale), rays, ray_valid)
+        images.append((out.rgb * 255).round().to(torch.uint8))
+        raydists.append(out.raydist)
+    return {"image": torch.stack(images), "raydist": torch.stack(raydists)}
+
+
+def score_family(model, family: str, camera, n: int, seed: int, max_depth: float, jitter: float = 0.0) -> dict:
+    """Model and both priors on ``n`` renders of ``family`` through ``camera`` (``jitter``: see
+    ``jittered_renders``; 0 renders the family as it is)."""
     from tokenadapt.synthetic import SyntheticDepthDataset
 
-    data = SyntheticDepthDataset(family, camera, n, seed=seed).stack()
+    if jitter > 0:
+        data = jittered_renders(family, camera, n, seed, jitter)
+    else:
+        data = SyntheticDepthDataset(family, camera, n, seed=seed).stack()
     images, raydist = data["image"].float() / 255, data["raydist"]
     mask = (raydist > 1e-3) & (raydist <= max_depth)  # every pixel that hits a surface in range
     with torch.no_grad():  # inference only: no autograd graph (less memory, no grad-to-scalar warnings)
@@ -109,6 +138,9 @@ def main() -> None:
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
     parser.add_argument("--seed", type=int, default=777, help="dataset seed; training sets use others (default %(default)s)")
     parser.add_argument("--max-depth", type=float, default=80.0, help="ray-distance cap in metres (default %(default)s)")
+    parser.add_argument("--texture-jitter", type=float, default=0.0, metavar="J",
+                        help="multiply each surface's texture world size by exp(U(-J, J)): tests whether the model "
+                             "reads distance off known texture sizes (default 0: as rendered)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = parser.parse_args()
@@ -122,14 +154,17 @@ def main() -> None:
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         raise SystemExit(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
+    if not 0 <= args.texture_jitter <= 3:
+        raise SystemExit(f"--texture-jitter {args.texture_jitter}; expected a value in [0, 3] (log of the largest factor)")
     model = load_sandbox_model(args.weights)
     lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
     lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
     print(f"model {args.weights or 'shipped sandbox'}, {args.n} images per family and lens, {args.size}x{args.size}, "
-          f"seed {args.seed}, cap {args.max_depth:g} m, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
+          f"seed {args.seed}, cap {args.max_depth:g} m, texture jitter {args.texture_jitter:g}, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
     results, t0 = {}, time.time()
     for lens, camera in lenses.items():
-        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth) for f in families}
+        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter)
+                          for f in families}
         _print_table(lens, results[lens])
     print(f"\n{time.time() - t0:.0f} s")
     if args.json:
