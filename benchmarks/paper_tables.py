@@ -192,6 +192,8 @@ def main() -> None:
     resume = Path(args.merge) if args.merge else json_path
     raw: dict[str, dict] = json.loads(resume.read_text()) if resume.is_file() else {}
     for seed in args.seeds:
+        if all(v in raw.get(str(seed), {}) for v in args.variants):
+            continue  # resumed: this seed is complete (its renders are not made again)
         cfg = ex.ExperimentConfig(seed=seed, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
         torch.manual_seed(seed)
         train_set = ex.make_train_set(cfg)
