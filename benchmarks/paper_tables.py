@@ -27,7 +27,6 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -205,7 +204,7 @@ def main() -> None:
             done[name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
             json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
-    cfg = replace(cfg, seed=0)
+    cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
     text = report(raw, args, cfg, time.perf_counter() - started, ex.parameter_share(model, cfg))
     Path(args.out).write_text(text)
     print(text)
