@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the shipped model's)")
     parser.add_argument("--depth", type=int, default=None, help="ViT blocks (default: the shipped model's)")
     parser.add_argument("--heads", type=int, default=None, help="attention heads")
+    parser.add_argument("--patch-size", type=int, default=None,
+                        help="ViT patch side in pixels (default: the shipped model's 8, an 8x8 token grid at 64 px)")
+    parser.add_argument("--features", type=int, default=None, help="DPT decoder width (default: the shipped model's)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -46,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
     parser.add_argument("--out", type=Path, default=default_weights_path(), help="weights file (default %(default)s)")
     args = parser.parse_args(argv)
+    if args.patch_size is not None and (args.patch_size < 1 or defaults.model.img_size % args.patch_size):
+        parser.error(f"--patch-size {args.patch_size}; expected a divisor of the {defaults.model.img_size}-pixel "
+                     "training images (e.g. 4 or 8)")
     for name in ("steps", "train_images", "batch_size", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
@@ -62,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         model = dataclasses.replace(model, embed_dim=args.embed_dim or model.embed_dim, depth=depth,
                                     num_heads=args.heads or model.num_heads,
                                     taps=tuple(max(0, (i + 1) * depth // 4 - 1) for i in range(4)))
+    if args.patch_size or args.features:
+        model = dataclasses.replace(model, patch_size=args.patch_size or model.patch_size,
+                                    features=args.features or model.features)
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,

@@ -1,0 +1,41 @@
+"""scripts/train_sandbox.py: the architecture and recipe flags reach the weights file; bad sizes are refused."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from safetensors import safe_open
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("train_sandbox", ROOT / "scripts" / "train_sandbox.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_flags_are_recorded_in_the_weights(tmp_path):
+    out = tmp_path / "s.safetensors"
+    assert _script().main(["--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
+                           "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain",
+                           "--out", str(out)]) == 0
+    with safe_open(str(out), "pt") as fh:
+        meta = fh.metadata()
+    config, recipe = json.loads(meta["config"]), json.loads(meta["extra"])["recipe"]
+    assert (config["patch_size"], config["features"], config["depth"], config["taps"]) == (4, 8, 2, [0, 0, 0, 1])
+    assert recipe["augment"] is not None and "terrain" not in recipe["families"]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--patch-size", "5"], "--patch-size 5; expected a divisor"),
+    (["--steps", "0"], "--steps 0; expected a positive integer"),
+    (["--train-images", "-3"], "--train-images -3"),
+])
+def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        _script().main([*argv, "--out", str(tmp_path / "s.safetensors")])
+    assert info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "s.safetensors").exists()
