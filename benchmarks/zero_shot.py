@@ -116,6 +116,41 @@ def score_family(model, family: str, camera, n: int, seed: int, max_depth: float
     }
 
 
+def figure_rows(model, family: str, camera, seed: int, max_depth: float, k: int = 8) -> torch.Tensor:
+    """``(3, 3 * H, k * W)`` in [0, 1]: the first ``k`` renders of ``family``, their inverse ray distance,
+    and the model's prediction aligned to it (each map stretched to its own range; black: no ground truth)."""
+    from tokenadapt.recipe import fit_scale_shift
+    from tokenadapt.synthetic import SyntheticDepthDataset
+
+    data = SyntheticDepthDataset(family, camera, k, seed=seed).stack()
+    images, raydist = data["image"].float() / 255, data["raydist"]
+    mask = (raydist > 1e-3) & (raydist <= max_depth)
+    with torch.no_grad():
+        pred = model(images)
+    inverse = torch.where(mask, 1.0 / raydist.clamp_min(1e-3), 0.0)
+    scale, shift = fit_scale_shift(pred, inverse, mask)
+    aligned = scale[:, None, None] * pred + shift[:, None, None]
+
+    def stretch(maps: torch.Tensor) -> torch.Tensor:  # (k, H, W) -> (k, 3, H, W), per image on its valid pixels
+        lo = torch.where(mask, maps, torch.inf).amin((1, 2), keepdim=True)
+        hi = torch.where(mask, maps, -torch.inf).amax((1, 2), keepdim=True)
+        out = ((maps - lo) / (hi - lo).clamp_min(1e-9)).clamp(0, 1) * mask
+        return out[:, None].expand(-1, 3, -1, -1)
+
+    columns = torch.cat([images, stretch(inverse), stretch(aligned)], dim=2)  # (k, 3, 3H, W)
+    return torch.cat(list(columns), dim=2)
+
+
+def save_figure(path: str, rows: list[torch.Tensor], zoom: int = 3) -> None:
+    """Stack ``figure_rows`` outputs and write a PNG, each pixel ``zoom`` x ``zoom``."""
+    import numpy as np
+    from PIL import Image
+
+    grid = torch.cat(rows, dim=1).permute(1, 2, 0).mul(255).round().to(torch.uint8).numpy()
+    Image.fromarray(np.ascontiguousarray(grid)).resize((grid.shape[1] * zoom, grid.shape[0] * zoom),
+                                                       Image.NEAREST).save(path)
+
+
 def _print_table(lens: str, rows: dict[str, dict]) -> None:
     print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
     print("| family | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible (<= 0.8 both) |")
@@ -143,6 +178,9 @@ def main() -> None:
                              "reads distance off known texture sizes (default 0: as rendered)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+    parser.add_argument("--figure", default=None,
+                        help="also write a PNG: per family, 8 pinhole renders, their inverse ray distance, the "
+                             "model's aligned prediction")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -166,6 +204,9 @@ def main() -> None:
         results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter)
                           for f in families}
         _print_table(lens, results[lens])
+    if args.figure:
+        pinhole = lenses[f"pinhole {args.fov:g}°"]
+        save_figure(args.figure, [figure_rows(model, f, pinhole, args.seed, args.max_depth) for f in families])
     print(f"\n{time.time() - t0:.0f} s")
     if args.json:
         with open(args.json, "w") as fh:

@@ -34,12 +34,14 @@ def test_main_scores_model_and_priors_and_refuses_a_bad_jitter(tmp_path, monkeyp
                                                                  features=8)), tmp_path / "w.safetensors")
     out = tmp_path / "zs.json"
     argv = ["zero_shot.py", "--weights", str(weights), "--families", "room", "--n", "3", "--size", "32",
-            "--texture-jitter", "0.5", "--json", str(out)]
+            "--figure", str(tmp_path / "f.png"), "--texture-jitter", "0.5", "--json", str(out)]
     monkeypatch.setattr(sys, "argv", argv)
     zero_shot.main()
     row = json.loads(out.read_text())["results"]["pinhole 70°"]["room"]
     assert row["model"]["images"] == 3 and {"ramp", "mean map"} <= set(row)
     assert "texture jitter 0.5" in capsys.readouterr().out
+    from PIL import Image
+    assert Image.open(tmp_path / "f.png").size == (8 * 32 * 3, 3 * 32 * 3)  # 8 renders; image, truth, prediction
     monkeypatch.setattr(sys, "argv", [*argv[:-4], "--texture-jitter", "-1"])
     with pytest.raises(SystemExit, match="texture-jitter -1"):
         zero_shot.main()
