@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
+    parser.add_argument("--device", default="cpu", help="train there, e.g. cuda (default %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
     parser.add_argument("--out", type=Path, default=default_weights_path(), help="weights file (default %(default)s)")
@@ -56,6 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
 
+    try:
+        device = torch.device(args.device)
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        parser.error(f"--device {args.device}: {str(err).splitlines()[0]}; use cpu, or a device this machine has")
     torch.set_num_threads(args.threads)
     families = None
     if args.hold_out:
@@ -76,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                               pinhole_fov_range=tuple(args.fov_range), model=model,
                               augment=AugmentConfig() if args.augment else None)
     t0 = time.time()
-    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out)
+    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device)
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
           f"delta1 {summary['val_delta1']:.3f}")
     return 0

@@ -101,6 +101,7 @@ def train_sandbox(
     log: Callable[[str], None] = print,
     progress: bool = True,
     out: str | Path | None = None,
+    device: str | torch.device = "cpu",
 ) -> tuple[SandboxDepthModel, dict[str, Any]]:
     """Train a sandbox model from scratch with recipe ``cfg`` and save it (atomically).
 
@@ -111,6 +112,8 @@ def train_sandbox(
         out: weights file to write; ``None`` means ``default_weights_path()``, so a first use
             without shipped weights trains once and caches the result where
             ``load_sandbox_model()`` looks.
+        device: where the model trains; renders stay on the CPU and each batch moves there
+            (the weights file is written from CPU tensors either way).
 
     Returns:
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
@@ -124,7 +127,7 @@ def train_sandbox(
     log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
         f"in {time.time() - t0:.0f} s")
 
-    model = SandboxDepthModel(cfg.model)
+    model = SandboxDepthModel(cfg.model).to(device)
     log(f"model: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos_embed" not in n]
     rest = [p for n, p in model.named_parameters() if p.ndim < 2 or "pos_embed" in n]
@@ -149,6 +152,7 @@ def train_sandbox(
         mask = torch.where(flip[:, None, None], mask.flip(-1), mask)
         if cfg.augment is not None:
             images, depth, mask = augment_batch(images, depth, mask, cfg.augment, gen)
+        images, depth, mask = images.to(device), depth.to(device), mask.to(device)
         gt = normalized_disparity(depth, mask)
         for group in opt.param_groups:
             group["lr"] = lr_at(step)
@@ -167,8 +171,9 @@ def train_sandbox(
                 f"d1 {scores['delta1']:.3f} ({time.time() - t_train:.0f} s)")
     model.eval()
     scores = evaluate(model, val)
+    model = model.cpu()
     summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
-               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "recipe": cfg.to_dict()}
+               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "device": str(device), "recipe": cfg.to_dict()}
     path = save_sandbox_model(model, out if out is not None else default_weights_path(), extra=summary)
     log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return model, summary
@@ -178,7 +183,9 @@ def train_sandbox(
 def evaluate(model: SandboxDepthModel, data: dict[str, torch.Tensor], batch_size: int = 32) -> dict[str, float]:
     """AbsRel / delta1 of ``model`` on stacked renders (``SyntheticDepthDataset.stack`` output)."""
     model.eval()
-    preds = [model(data["image"][i : i + batch_size].float() / 255) for i in range(0, data["image"].shape[0], batch_size)]
+    device = next(model.parameters()).device
+    preds = [model(data["image"][i : i + batch_size].to(device).float() / 255).cpu()
+             for i in range(0, data["image"].shape[0], batch_size)]
     # The library's protocol; pinhole renders, so z-depth, aligned by scale and shift in disparity.
     rows = score_batch(torch.cat(preds), data["depth"], data["valid"], output_kind="disparity", depth="zdepth",
                        angle_bins=())

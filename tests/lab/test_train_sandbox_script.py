@@ -27,12 +27,14 @@ def test_flags_are_recorded_in_the_weights(tmp_path):
     config, recipe = json.loads(meta["config"]), json.loads(meta["extra"])["recipe"]
     assert (config["patch_size"], config["features"], config["depth"], config["taps"]) == (4, 8, 2, [0, 0, 0, 1])
     assert recipe["augment"] is not None and "terrain" not in recipe["families"]
+    assert json.loads(meta["extra"])["device"] == "cpu"
 
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--patch-size", "5"], "--patch-size 5; expected a divisor"),
     (["--steps", "0"], "--steps 0; expected a positive integer"),
     (["--train-images", "-3"], "--train-images -3"),
+    (["--device", "nonsense"], "--device nonsense"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys):
     with pytest.raises(SystemExit) as info:
