@@ -14,6 +14,14 @@ unaffected by what else the process holds).
     python benchmarks/overhead.py                 # DA-V2-S and -B at 518x518 (~5 min on 2 CPU cores)
     python benchmarks/overhead.py --all           # every model x (518x518, 462x616, 700x700); hours on CPU
     python benchmarks/overhead.py --models da2-l --sizes 518x518 --rounds 4
+    python benchmarks/overhead.py --models dpt-beit-l depth-pro --rounds 2   # at 512x512 and 1536x1536
+
+Depth Pro runs at one input size (1536x1536: tiles of 384 at three scales); other sizes are refused,
+as its adapter would resize them to it. Its sequence column reads "N in each of T tiles + image + FOV":
+the patch encoder runs the T tiles as one batch, the image and FOV encoders the whole image at 384.
+The fused-SDPA column counts the fused attention kernels per forward; a model whose attention runs
+outside them (eager) shows 0 there and its softmax calls beside it, and its FLOPs still count the
+attention matmuls.
 
 On a CUDA device (`--device cuda`, the default when one is visible) the same three variants run
 on two copies of the model (one untouched, one with tokens, so switching never recompiles), after
@@ -51,7 +59,8 @@ FLOP_MAPPING = {SDPA_CPU: sdpa_flop.__wrapped__,
 FUSED_SDPA = {"_scaled_dot_product_flash_attention_for_cpu", "_scaled_dot_product_flash_attention",
               "_scaled_dot_product_efficient_attention", "_scaled_dot_product_cudnn_attention"}
 
-# Public Hugging Face configs of the checkpoints (Depth-Anything-V2-{Small,Base,Large}-hf, Intel/dpt-large).
+# Public Hugging Face configs of the checkpoints (Depth-Anything-V2-{Small,Base,Large}-hf, Intel/dpt-large), and
+# the two below as transformers' conversion scripts build them.
 MODELS: dict[str, dict[str, Any]] = {
     "da2-s": dict(family="da", hidden=384, depth=12, heads=6, out=[3, 6, 9, 12], neck=[48, 96, 192, 384], fusion=64),
     "da2-b": dict(family="da", hidden=768, depth=12, heads=12, out=[3, 6, 9, 12], neck=[96, 192, 384, 768], fusion=128),
@@ -59,6 +68,14 @@ MODELS: dict[str, dict[str, Any]] = {
                   fusion=256),
     "dpt-l": dict(family="dpt", hidden=1024, depth=24, heads=16, out=[5, 11, 17, 23], neck=[256, 512, 1024, 1024],
                   fusion=256),
+    # Intel/dpt-beit-large-512 (MiDaS v3.1 BEiT-L 512; convert_dpt_beit_to_hf.py): BEiT-L/16 at 512 with
+    # relative-position bias, out_indices [6, 12, 18, 24], DPTConfig defaults otherwise. Default size 512x512.
+    "dpt-beit-l": dict(family="dpt-beit", hidden=1024, depth=24, heads=16, out=[6, 12, 18, 24],
+                       neck=[256, 512, 1024, 1024], fusion=256, patch=16, image=512),
+    # apple/DepthPro-hf (convert_depth_pro_weights_to_hf.py): one DINOv2-L/16 at 384 for each of the patch,
+    # image and FOV encoders, use_fov_model=True, DepthProConfig defaults otherwise (tiles of 384 at scales
+    # 0.25, 0.5, 1: one input size, 1536x1536). `config`: extra DepthProConfig arguments (the tests' tiny layout).
+    "depth-pro": dict(family="depth-pro", hidden=1024, depth=24, heads=16, patch=16, image=384, fov=True),
 }
 PAPER_SIZES = [(518, 518), (462, 616), (700, 700)]
 VARIANTS = ("base", "off", "on")  # base = tokens removed = the untouched model
@@ -67,9 +84,14 @@ VARIANTS = ("base", "off", "on")  # base = tokens removed = the untouched model
 def build(spec: dict[str, Any] | str, image_size: int | None = None, device: str | torch.device | None = None):
     """A depth adapter around a randomly initialised model built from `spec` (a MODELS key or dict).
 
+    `image_size`: the ViT's configured image size (position embeddings; default: the checkpoint's); for
+    Depth Pro, which runs at one input size, it may only name that size (anything else is refused).
     `device`: build the model there (weights initialised on it: no CPU copy of a large model).
     """
     s = MODELS[spec] if isinstance(spec, str) else spec
+    if image_size is not None and s["family"] == "depth-pro":
+        check_size(s, (image_size, image_size))
+        image_size = None
     torch.manual_seed(0)
     with torch.device(device) if device is not None else contextlib.nullcontext():
         model = _model(s, image_size)
@@ -78,8 +100,10 @@ def build(spec: dict[str, Any] | str, image_size: int | None = None, device: str
 
 def _model(s: dict[str, Any], image_size: int | None):
     from transformers import (
+        BeitConfig,
         DepthAnythingConfig,
         DepthAnythingForDepthEstimation,
+        DepthProForDepthEstimation,
         Dinov2Config,
         DPTConfig,
         DPTForDepthEstimation,
@@ -93,11 +117,82 @@ def _model(s: dict[str, Any], image_size: int | None):
         config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=s["hidden"],
                                      neck_hidden_sizes=s["neck"], fusion_hidden_size=s["fusion"], patch_size=14)
         return DepthAnythingForDepthEstimation(config)
+    if s["family"] == "dpt-beit":
+        # SDPA as transformers' default (the bias is its float mask); `attn="eager"` to measure eager attention.
+        backbone = BeitConfig(hidden_size=s["hidden"], num_hidden_layers=s["depth"], num_attention_heads=s["heads"],
+                              intermediate_size=4 * s["hidden"], patch_size=s["patch"], image_size=image_size or s["image"],
+                              use_relative_position_bias=True, reshape_hidden_states=False, out_indices=s["out"],
+                              attn_implementation=s.get("attn", "sdpa"))
+        return DPTForDepthEstimation(DPTConfig(backbone_config=backbone, neck_hidden_sizes=s["neck"],  # DPT's choice
+                                               fusion_hidden_size=s["fusion"],  # wins over its backbone's
+                                               attn_implementation=s.get("attn", "sdpa")))
+    if s["family"] == "depth-pro":
+        return DepthProForDepthEstimation(_depth_pro_config(s))
     config = DPTConfig(hidden_size=s["hidden"], num_hidden_layers=s["depth"], num_attention_heads=s["heads"],
                        intermediate_size=4 * s["hidden"], image_size=image_size or 384, patch_size=16,
                        backbone_out_indices=s["out"], neck_hidden_sizes=s["neck"], fusion_hidden_size=s["fusion"],
                        use_auxiliary_head=False, attn_implementation="sdpa")
     return DPTForDepthEstimation(config)
+
+
+def _depth_pro_config(s: dict[str, Any]):
+    from transformers import DepthProConfig
+
+    encoder = {"model_type": "dinov2", "hidden_size": s["hidden"], "num_hidden_layers": s["depth"],
+               "num_attention_heads": s["heads"], "patch_size": s["patch"], "image_size": s["image"],
+               "use_mask_token": False, "attn_implementation": "sdpa"}
+    # One dict each: the config keeps (and edits) the dict it is given.
+    return DepthProConfig(patch_size=s["image"], patch_model_config=dict(encoder), image_model_config=dict(encoder),
+                          fov_model_config=dict(encoder), use_fov_model=s["fov"], **s.get("config", {}))
+
+
+def native_size(spec: dict[str, Any] | str) -> tuple[int, int] | None:
+    """The one input size a model runs at (Depth Pro: its tile over the smallest scale), None if any size runs."""
+    s = MODELS[spec] if isinstance(spec, str) else spec
+    if s["family"] != "depth-pro":
+        return None
+    from tokenadapt.models.depth_pro import native_size as side
+
+    n = side(_depth_pro_config(s))
+    return n, n
+
+
+def check_size(spec: dict[str, Any] | str, size: tuple[int, int]) -> None:
+    """Refuse a size other than a fixed-size model's own: its adapter would resize to it and measure that."""
+    native = native_size(spec)
+    if native is not None and tuple(size) != native:
+        n = native[0]
+        raise ValueError(f"size {size[0]}x{size[1]}: Depth Pro runs at one input size, {n}x{n} (its tile size over "
+                         f"the smallest of scaled_images_ratios), and its adapter resizes every image to it, so "
+                         f"another size would measure the {n}x{n} forward; use {n}x{n} or leave the size out")
+
+
+def sizes_for(spec: dict[str, Any] | str, sizes: list[tuple[int, int]] | None = None,
+              all_sizes: bool = False) -> list[tuple[int, int]]:
+    """The sizes to measure `spec` at: its one size for Depth Pro (others refused), else `sizes`, the paper's
+    three (`all_sizes`) or its default (518x518; the checkpoint's for DPT-BEiT-L: 512x512)."""
+    native = native_size(spec)
+    if native is not None:
+        for size in sizes or []:
+            check_size(spec, size)
+        return [native]
+    s = MODELS[spec] if isinstance(spec, str) else spec
+    return PAPER_SIZES if all_sizes else sizes or [(s.get("image", 518),) * 2]
+
+
+def sequence(adapter, spec: dict[str, Any] | str, size: tuple[int, int]) -> str:
+    """Each ViT call's sequence length N at `size`, as the table's size column shows it."""
+    s = MODELS[spec] if isinstance(spec, str) else spec
+    if s["family"] != "depth-pro":
+        p = adapter.patch_size
+        return str((size[0] // p) * (size[1] // p) + 1)
+    config, side = adapter.model.config, size[0]
+    n = (s["image"] // s["patch"]) ** 2 + 1
+    tiles = 0  # as transformers' split_to_patches: one tile at the tile size, else unfolded with overlap
+    for ratio, overlap in zip(config.scaled_images_ratios, config.scaled_images_overlap_ratios):
+        scaled, tile = int(side * ratio), config.patch_size
+        tiles += 1 if scaled == tile else ((scaled - tile) // int(tile * (1 - overlap)) + 1) ** 2
+    return f"{n} in each of {tiles} tiles + image" + (" + FOV" if s["fov"] else "")
 
 
 def profile_forward(fn) -> tuple[int, list[str]]:
@@ -189,7 +284,8 @@ def measure(adapter, size: tuple[int, int], m: int = 8, rounds: int = 8, batch: 
     out["off_equals_base"], out["on_equals_base"] = (torch.equal(y[k], y["base"]) for k in ("off", "on"))
     if profile:
         out["sdpa_calls"] = {k: sum(op.removeprefix("aten::") in FUSED_SDPA for op in ops[k]) for k in VARIANTS}
-        out["softmax_calls"] = {k: sum(op in ("aten::_softmax", "aten::softmax") for op in ops[k]) for k in VARIANTS}
+        # aten::softmax dispatches aten::_softmax, and the profiler records both: count the kernel, once a call.
+        out["softmax_calls"] = {k: ops[k].count("aten::_softmax") for k in VARIANTS}
         out["off_same_ops_as_base"] = ops["off"] == ops["base"]
     for clock, series in (("", times), ("cpu_", cpu)) if rounds else ():
         out.update(ratio_stats(series, clock))
@@ -319,8 +415,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", choices=["cpu", "cuda"], default=default_device(), help="default: cuda when available")
     p.add_argument("--models", nargs="+", default=["da2-s", "da2-b"], choices=list(MODELS))
-    p.add_argument("--sizes", nargs="+", type=size_arg, default=[(518, 518)], help="HxW; DPT rounds to multiples of 16")
-    p.add_argument("--all", action="store_true", help="every model at 518x518, 462x616 and 700x700")
+    p.add_argument("--sizes", nargs="+", type=size_arg, default=None,
+                   help="HxW; DPT rounds to multiples of 16 (default: 518x518; dpt-beit-l 512x512; depth-pro runs "
+                        "at 1536x1536 only)")
+    p.add_argument("--all", action="store_true", help="every model at 518x518, 462x616 and 700x700 (depth-pro: 1536x1536)")
     p.add_argument("--m", type=int, default=8)
     p.add_argument("--rounds", type=int, default=None,
                    help="interleaved rounds (one forward per variant each); default 8 on cpu, 30 on cuda")
@@ -342,6 +440,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--batch {args.batch}: one batch size per CPU run")
     if min(args.batch) < 1 or args.rounds < 1 or args.m < 1:
         p.error(f"--batch {args.batch}, --rounds {args.rounds}, --m {args.m}: each must be >= 1")
+    for name in list(MODELS) if args.all else args.models:
+        try:
+            sizes_for(name, None if args.all else args.sizes, args.all)
+        except ValueError as e:
+            p.error(f"--models {name} --sizes: {e}")
     return args
 
 
@@ -354,7 +457,6 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     models = list(MODELS) if args.all else args.models
-    sizes = PAPER_SIZES if args.all else args.sizes
     print(f"# machine: {machine()}; load average at start {os.getloadavg()}; keep_freed_memory: {kept}")
     print("| model | size (tokens N) | FLOP ratio on/base | wall on/base (IQR) | wall off/base (IQR) | "
           "CPU-time on/base (IQR) | CPU-time off/base (IQR) | 95% CI of the median, wall on/base; off/base | "
@@ -363,17 +465,19 @@ def main(argv: list[str] | None = None) -> None:
           "fused SDPA calls base/off/on | off ops == base ops |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in models:
-        for size in sizes:
+        for size in sizes_for(name, None if args.all else args.sizes, args.all):
             adapter = build(name)
             size = adapter.valid_size(*size)
             r = measure(adapter, size, args.m, args.rounds, args.batch[0])
-            p_ = adapter.patch_size
-            n = (size[0] // p_) * (size[1] // p_) + 1
+            n = sequence(adapter, name, size)
             dim = MODELS[name]["hidden"]
             expect = r["blocks"] * args.m * dim * 4
             tok = r["params"]["on"] - r["params"]["base"]
             med = "/".join(f"{statistics.median(r['times'][k]):.2f}" for k in VARIANTS)
             dpeak = r["peak"]["on"] - r["peak"]["base"]
+            sdpa = "/".join(str(r["sdpa_calls"][k]) for k in VARIANTS)
+            if any(r["softmax_calls"].values()):  # attention outside the fused kernel (eager): say so, do not hide it
+                sdpa += " (softmax " + "/".join(str(r["softmax_calls"][k]) for k in VARIANTS) + ")"
             total_base = r["peak"]["base"] + r["params"]["base"]
             iqr = " | ".join(f"{pct(q[0])} ({pct(q[1])}..{pct(q[2])})" for q in
                              (r["on_ratio"], r["off_ratio"], r["cpu_on_ratio"], r["cpu_off_ratio"]))
@@ -383,7 +487,7 @@ def main(argv: list[str] | None = None) -> None:
                   f"| {med} | {tok} ({'=' if tok == expect else '!='} {expect}) "
                   f"| {100 * tok / r['params']['base']:.3f}% "
                   f"| {dpeak + tok:+d} ({100 * (dpeak + tok) / total_base:.3f}% of params+activations) "
-                  f"| {r['sdpa_calls']['base']}/{r['sdpa_calls']['off']}/{r['sdpa_calls']['on']} "
+                  f"| {sdpa} "
                   f"| {r['off_same_ops_as_base']} |", flush=True)
             del adapter
     print(f"# load average at end {os.getloadavg()}")
@@ -417,7 +521,7 @@ def main_cuda(args: argparse.Namespace) -> None:
         for dtype in sorted(args.dtypes, key=list(DTYPES).index):  # fp32 first: the cast to bf16 is one-way
             base.model.to(DTYPES[dtype])
             tok.model.to(DTYPES[dtype])
-            for size in PAPER_SIZES if args.all else args.sizes:
+            for size in sizes_for(name, None if args.all else args.sizes, args.all):
                 size = base.valid_size(*size)
                 for mode in args.modes:
                     for batch in args.batch:
