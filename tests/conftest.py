@@ -12,3 +12,21 @@ def _keep_torch_threads():
     threads = torch.get_num_threads()
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(autouse=True)
+def _clear_beit_position_index_cache():
+    """transformers caches BEiT's relative-position index in a process-wide ``lru_cache`` keyed on the
+    window size alone; built under ``torch.inference_mode`` (the overhead benchmark's tests), it is an
+    inference tensor, and any later BEiT training forward at that window size fails ("Inference
+    tensors cannot be saved for backward"). Clear it between tests so no test depends on another's mode."""
+    yield
+    import sys
+
+    for module, cls in (("transformers.models.beit.modeling_beit", "BeitRelativePositionBias"),
+                        ("transformers.models.data2vec.modeling_data2vec_vision", "Data2VecVisionRelativePositionBias")):
+        if module in sys.modules and hasattr(sys.modules[module], cls):
+            fn = getattr(sys.modules[module], cls).generate_relative_position_index
+            for cell in fn.__closure__ or ():
+                if hasattr(cell.cell_contents, "cache_clear"):
+                    cell.cell_contents.cache_clear()
