@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import IO
 
 import torch
 from zero_shot import CREDIBLE, score_family
@@ -41,25 +42,24 @@ def train_missing(families: list[str], out: Path, train_args: list[str], jobs: i
     todo = [f for f in families if not weights_for(out, f).exists()]
     env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "lab"), os.environ.get("PYTHONPATH", "")])}
-    running: dict[str, tuple[subprocess.Popen, float]] = {}
+    running: dict[str, tuple[subprocess.Popen, float, IO[str]]] = {}  # family -> (process, start, its log)
     seconds: dict[str, float] = {}
     while todo or running:
         while todo and len(running) < jobs:
             family = todo.pop(0)
-            log = open(out / f"lofo_{family}.log", "w")  # noqa: SIM115 - closed with the process below
+            log = open(out / f"lofo_{family}.log", "w")  # noqa: SIM115 - closed when the process ends
             cmd = [sys.executable, str(TRAINER), "--hold-out", family, "--out", str(weights_for(out, family)),
                    "--threads", "1", *train_args]
             print(f"training without {family}: {' '.join(cmd[1:])}", flush=True)
-            running[family] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
-            running[family][0].log = log  # type: ignore[attr-defined]
+            running[family] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time(), log)
         time.sleep(1)
-        for family, (proc, start) in list(running.items()):
+        for family, (proc, start, log) in list(running.items()):
             if proc.poll() is None:
                 continue
-            proc.log.close()  # type: ignore[attr-defined]
+            log.close()
             del running[family]
             if proc.returncode != 0:
-                for other, _ in running.values():
+                for other, _, _ in running.values():
                     other.terminate()
                 tail = (out / f"lofo_{family}.log").read_text().splitlines()[-5:]
                 raise SystemExit(f"training without {family} failed (exit {proc.returncode}); its log ends:\n"

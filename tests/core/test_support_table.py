@@ -1,26 +1,18 @@
 """docs/SUPPORT.md is exactly what scripts/support_table.py prints from the test cases."""
 
-import importlib.util
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("support_table", ROOT / "scripts" / "support_table.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_support_md_is_the_generated_table():
-    expected = _script().table()
+def test_support_md_is_the_generated_table(load_script):
+    expected = load_script("support_table").table()
     actual = (ROOT / "docs" / "SUPPORT.md").read_text(encoding="utf-8")
     assert actual == expected, "docs/SUPPORT.md is stale: run python scripts/support_table.py --write docs/SUPPORT.md"
 
 
-def test_every_case_has_a_row_and_every_refusal_names_an_alternative():
-    module = _script()
+def test_every_case_has_a_row_and_every_refusal_names_an_alternative(load_script):
+    module = load_script("support_table")
     families = module.load_families()
     text = module.table()
     assert all(f"`{c.name}`" in text for c in [*families.CASES, *families.REFUSALS])

@@ -1,25 +1,14 @@
 """scripts/train_sandbox.py: the architecture and recipe flags reach the weights file; bad sizes are refused."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 from safetensors import safe_open
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("train_sandbox", ROOT / "scripts" / "train_sandbox.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_flags_are_recorded_in_the_weights(tmp_path):
+def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     out = tmp_path / "s.safetensors"
-    assert _script().main(["--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
+    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
                            "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain",
                            "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
@@ -36,8 +25,8 @@ def test_flags_are_recorded_in_the_weights(tmp_path):
     (["--train-images", "-3"], "--train-images -3"),
     (["--device", "nonsense"], "--device nonsense"),
 ])
-def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys):
+def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
-        _script().main([*argv, "--out", str(tmp_path / "s.safetensors")])
+        load_script("train_sandbox").main([*argv, "--out", str(tmp_path / "s.safetensors")])
     assert info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "s.safetensors").exists()
