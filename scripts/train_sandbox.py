@@ -42,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--patch-size", type=int, default=None,
                         help="ViT patch side in pixels (default: the shipped model's 8, an 8x8 token grid at 64 px)")
     parser.add_argument("--features", type=int, default=None, help="DPT decoder width (default: the shipped model's)")
+    parser.add_argument("--stem", choices=("patch", "conv"), default=None,
+                        help="patch projection (ViT, the shipped model's) or a convolutional stem that also feeds the "
+                             "decoder's finest stage (DPT-Hybrid-like)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -77,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.patch_size or args.features:
         model = dataclasses.replace(model, patch_size=args.patch_size or model.patch_size,
                                     features=args.features or model.features)
+    if args.stem:
+        model = dataclasses.replace(model, stem=args.stem)
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,

@@ -191,6 +191,7 @@ ADAPTERS: dict[str, tuple[str, Callable[[nn.Module], Trainable]]] = {
     "decoder affine (switchable)": ("tokens", lambda m: _switchable_decoder(m, "affine", False)),
     "decoder LoRA r=4 (switchable)": ("lora", lambda m: _switchable_decoder(m, "lora", False)),
     "tokens m=8 + decoder affine (switchable)": ("tokens", lambda m: _switchable_decoder(m, "affine", True)),
+    "tokens m=8 + decoder LoRA r=4 (switchable)": ("lora", lambda m: _switchable_decoder(m, "lora", True)),
     "decoder+head (encoder frozen)": ("decoder", lambda m: _in_place(m, True)),
     "tokens m=8 + decoder+head": ("decoder", lambda m: _tokens_and_decoder(m, 8)),
     "full fine-tuning": ("finetune", lambda m: _in_place(m, False)),
@@ -207,6 +208,10 @@ RECIPES: dict[str, dict[str, Any]] = {
                                                   "camera_kind": "fov", "fov_range": (120.0, 200.0)},
     "recipe + raydist + tilt + decoder affine": {"loss_depth": "raydist", "axis_tilt": (30.0, 80.0),
                                                  "adapt": "tokens+decoder", "decoder_kind": "affine"},
+    "recipe + decoder affine": {"adapt": "decoder", "decoder_kind": "affine"},
+    "recipe + decoder LoRA r=4": {"adapt": "decoder", "decoder_kind": "lora"},
+    "recipe + tokens + decoder affine": {"adapt": "tokens+decoder", "decoder_kind": "affine"},
+    "recipe + tokens + decoder LoRA r=4": {"adapt": "tokens+decoder", "decoder_kind": "lora"},
     "recipe full fine-tuning": {"method": "finetune"},
 }
 

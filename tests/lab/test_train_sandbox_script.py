@@ -9,12 +9,13 @@ from safetensors import safe_open
 def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     out = tmp_path / "s.safetensors"
     assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
-                           "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain",
+                           "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain", "--stem", "conv",
                            "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
         meta = fh.metadata()
     config, recipe = json.loads(meta["config"]), json.loads(meta["extra"])["recipe"]
     assert (config["patch_size"], config["features"], config["depth"], config["taps"]) == (4, 8, 2, [0, 0, 0, 1])
+    assert config["stem"] == "conv"
     assert recipe["augment"] is not None and "terrain" not in recipe["families"]
     assert json.loads(meta["extra"])["device"] == "cpu"
 

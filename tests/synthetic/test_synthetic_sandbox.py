@@ -89,3 +89,47 @@ def test_tokens_attach_through_the_sandbox_backend(tmp_path):
     tokens.remove()
     loaded = ta.load_calibration_tokens(model, tmp_path / "t.safetensors")
     assert loaded.dim == 48
+
+
+CONV = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16, stem="conv")
+
+
+@pytest.mark.parametrize("patch", [4, 8, 16])
+def test_conv_stem_shapes_and_its_decoder_skip(patch):
+    model = SandboxDepthModel(CONV.__class__(**{**CONV.to_dict(), "patch_size": patch})).eval()
+    assert len(model.patch_embed.convs) == patch.bit_length() - 1  # log2(p) stride-2 convolutions
+    x = torch.rand(2, 3, 64, 48)
+    with torch.no_grad():
+        out = model(x)
+        assert out.shape == (2, 64, 48) and bool((out >= 0).all())
+        nn.init.zeros_(model.stem_skip.weight)
+        nn.init.zeros_(model.stem_skip.bias)
+        assert not torch.equal(model(x), out)  # the stride-2 stem map reaches the decoder
+
+
+def test_conv_stem_tokens_off_bit_exact_and_round_trip(tmp_path):
+    import tokenadapt as ta
+
+    model = SandboxDepthModel(CONV).eval()
+    x = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        base = model(x)
+        tokens = ta.add_calibration_tokens(model, m=4)
+        torch.nn.init.normal_(tokens.parameters_of(tokens.active)[0], std=1.0)
+        on = model(x)
+        with tokens.disabled():
+            off = model(x)
+    assert torch.equal(off, base) and not torch.equal(on, base)
+    tokens.remove()
+    loaded = load_sandbox_model(save_sandbox_model(model, tmp_path / "conv.safetensors"))
+    assert loaded.config == CONV
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x), base, atol=2e-2, rtol=2e-2)  # stored as float16
+
+
+def test_conv_stem_bad_options_raise():
+    with pytest.raises(ValueError, match="stem='vit'"):
+        SandboxDepthModel(SandboxConfig(stem="vit"))
+    with pytest.raises(ValueError, match="power of two"):
+        SandboxDepthModel(SandboxConfig(img_size=48, patch_size=6, stem="conv"))
+    assert SandboxConfig.from_dict({"depth": 8}).stem == "patch"  # files written before the option load as before

@@ -43,6 +43,10 @@ class SandboxConfig:
     mlp_ratio: float = 4.0
     taps: tuple[int, ...] = (1, 3, 5, 7)  # blocks whose outputs feed the DPT decoder
     features: int = 64  # decoder width
+    # "patch": one p x p convolution (ViT). "conv": log2(p) stacked 3x3 stride-2 convolutions (Xiao et al.
+    # 2021, "Early convolutions help transformers see better"), whose stride-2 map also feeds the decoder's
+    # finest stage, as DPT-Hybrid's ResNet stem does; a frozen encoder under tokens either way.
+    stem: str = "patch"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -79,6 +83,30 @@ class _Fusion(nn.Module):
         return self.out(F.interpolate(x, size=size, mode="bilinear", align_corners=False))
 
 
+class _ConvStem(nn.Module):
+    """``log2(p)`` 3x3 stride-2 convolutions (widths doubling from 32 up to ``c / 2``), ReLU, then 1x1 to ``c``.
+
+    Returns the patch map ``(B, c, H / p, W / p)`` and the first convolution's output (stride 2) for the decoder.
+    """
+
+    def __init__(self, c: int, p: int, **kw: Any) -> None:
+        super().__init__()
+        layers, ch = [], 3
+        for i in range(p.bit_length() - 1):
+            out = min(32 * 2**i, max(32, c // 2))
+            layers.append(nn.Conv2d(ch, out, 3, stride=2, padding=1, **kw))
+            ch = out
+        self.convs = nn.ModuleList(layers)
+        self.proj = nn.Conv2d(ch, c, 1, **kw)
+        self.skip_channels = layers[0].out_channels
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fine = x = F.relu(self.convs[0](x))
+        for conv in self.convs[1:]:
+            x = F.relu(conv(x))
+        return self.proj(x), fine
+
+
 class SandboxDepthModel(nn.Module):
     """ViT encoder (patch ``p``) + DPT decoder; taps reassembled at strides ``p/2, p, 2p, 4p``.
 
@@ -102,12 +130,21 @@ class SandboxDepthModel(nn.Module):
             raise ValueError(f"taps={cfg.taps} must be 4 block indices in [0, {cfg.depth}) for a {cfg.depth}-block model")
         if cfg.img_size % cfg.patch_size:
             raise ValueError(f"img_size={cfg.img_size} is not a multiple of patch_size={cfg.patch_size}")
+        if cfg.stem not in ("patch", "conv"):
+            raise ValueError(f"stem={cfg.stem!r}; use 'patch' (a ViT's patch projection) or 'conv' (a convolutional stem)")
+        if cfg.stem == "conv" and (cfg.patch_size < 2 or cfg.patch_size & (cfg.patch_size - 1)):
+            raise ValueError(f"patch_size={cfg.patch_size} with stem='conv': the stem halves the image log2(p) times, "
+                             "so p must be a power of two >= 2 (e.g. 8)")
         self.config = cfg
         self.patch_size, self.embed_dim = cfg.patch_size, cfg.embed_dim
         kw = {"device": device, "dtype": dtype}
         c, f = cfg.embed_dim, cfg.features
         grid = cfg.img_size // cfg.patch_size
-        self.patch_embed = nn.Conv2d(3, c, cfg.patch_size, stride=cfg.patch_size, **kw)
+        if cfg.stem == "patch":
+            self.patch_embed = nn.Conv2d(3, c, cfg.patch_size, stride=cfg.patch_size, **kw)
+        else:
+            self.patch_embed = _ConvStem(c, cfg.patch_size, **kw)
+            self.stem_skip = nn.Conv2d(self.patch_embed.skip_channels, f, 3, padding=1, **kw)
         self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, c, **kw) * 0.02)
         self.blocks = nn.ModuleList(
             [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
@@ -147,6 +184,11 @@ class SandboxDepthModel(nn.Module):
         pos = F.interpolate(pos, size=(gh, gw), mode="bicubic", align_corners=False)
         return pos.permute(0, 2, 3, 1).reshape(1, gh * gw, -1)
 
+    def _embed(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.config.stem == "conv":
+            return self.patch_embed(images)
+        return self.patch_embed(images), None
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Relative disparity ``(B, H, W)`` (non-negative) of images ``(B, 3, H, W)`` in [0, 1]."""
         if images.ndim != 4 or images.shape[1] != 3:
@@ -156,7 +198,7 @@ class SandboxDepthModel(nn.Module):
         if h % p or w % p:
             raise ValueError(f"image size {h}x{w} is not a multiple of patch_size={p}; crop or resize it")
         gh, gw = h // p, w // p
-        x = self.patch_embed((images - self.mean) / self.std)  # (B, C, gh, gw)
+        x, fine = self._embed((images - self.mean) / self.std)  # (B, C, gh, gw), stride-2 stem map or None
         x = x.flatten(2).transpose(1, 2) + self._pos_embed(gh, gw)  # (B, N, C)
         n = x.shape[1]
         taps = []
@@ -173,6 +215,11 @@ class SandboxDepthModel(nn.Module):
         y = self.fusion[3](maps[3], None, sizes[2])
         for k in (2, 1, 0):
             y = self.fusion[k](y, maps[k], sizes[k - 1] if k > 0 else sizes[4])
+        if fine is not None:
+            skip = self.stem_skip(fine)
+            if skip.shape[-2:] != y.shape[-2:]:
+                skip = F.interpolate(skip, size=y.shape[-2:], mode="bilinear", align_corners=False)
+            y = y + skip
         y = self.head(y)  # (B, 1, 4 * stride-2 size)
         y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
         return F.softplus(y[:, 0])
