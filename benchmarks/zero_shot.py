@@ -6,7 +6,7 @@
 
 For each family it renders ``--n`` images (64 x 64 by default) through a pinhole of ``--fov``
 degrees and, with ``--fisheye``, through equidistant Kannala-Brandt lenses of those fields of
-view, and scores three predictions of the **ray distance** (the distance along each pixel's ray,
+view, and scores four predictions of the **ray distance** (the distance along each pixel's ray,
 sound at any angle) on every pixel that hits a surface within ``--max-depth``:
 
 - ``model``: the model's relative inverse depth, aligned per image by scale and shift on the
@@ -15,7 +15,10 @@ sound at any angle) on every pixel that hits a surface within ``--max-depth``:
   on the ground-truth inverse ray distance itself (an upper bound on what knowing only "up is far,
   the centre is far" gives);
 - ``mean map``: prior (b), the mean inverse ray distance per pixel over the family's images,
-  aligned per image exactly like the model.
+  aligned per image exactly like the model;
+- ``pooled truth``: reference (c), not a prior: the truth's inverse ray distance averaged in
+  ``--block``-pixel blocks (16: a 4 x 4 grid at 64 px) and aligned like the model. It says how
+  coarse a prediction may be and still pass the bar: knowing depth only at that scale is enough.
 
 AbsRel and delta1 are computed per image and averaged. ``model / prior`` is the ratio of AbsRel;
 a model that generalises is clearly better than both priors (ratio <= 0.8, ``credible``). The
@@ -31,6 +34,7 @@ import os
 import time
 
 import torch
+import torch.nn.functional as F
 
 CREDIBLE = 0.8  # model / prior AbsRel ratio at or below which a model is clearly better than the prior
 
@@ -52,6 +56,15 @@ def ramp_bowl_basis(b: int, h: int, w: int) -> torch.Tensor:
     """Prior (a)'s basis ``(B, 3, H, W)``: constant, vertical ramp in [-1, 1], squared radius."""
     v, u = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
     return torch.stack([torch.ones_like(v), v, u * u + v * v])[None].expand(b, 3, h, w)
+
+
+def pooled_truth(raydist: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
+    """Reference (c): the truth's inverse ray distance averaged over ``k x k`` pixel blocks (valid pixels only),
+    bilinearly upsampled, ``(B, H, W)``: a predictor that knows depth only at that coarse scale."""
+    inv = torch.where(mask, 1.0 / raydist.clamp_min(1e-6), 0.0)[:, None]
+    m = mask.float()[:, None]
+    pooled = F.avg_pool2d(inv, k, ceil_mode=True) / F.avg_pool2d(m, k, ceil_mode=True).clamp_min(1e-6)
+    return F.interpolate(pooled, size=raydist.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
 
 
 def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict:
@@ -90,9 +103,10 @@ def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> d
     return {"image": torch.stack(images), "raydist": torch.stack(raydists)}
 
 
-def score_family(model, family: str, camera, n: int, seed: int, max_depth: float, jitter: float = 0.0) -> dict:
-    """Model and both priors on ``n`` renders of ``family`` through ``camera`` (``jitter``: see
-    ``jittered_renders``; 0 renders the family as it is)."""
+def score_family(model, family: str, camera, n: int, seed: int, max_depth: float, jitter: float = 0.0,
+                 block: int = 16) -> dict:
+    """Model, both priors and reference (c) (``pooled_truth`` in ``block``-pixel blocks) on ``n`` renders of
+    ``family`` through ``camera`` (``jitter``: see ``jittered_renders``; 0 renders the family as it is)."""
     from tokenadapt.synthetic import SyntheticDepthDataset
 
     if jitter > 0:
@@ -112,6 +126,7 @@ def score_family(model, family: str, camera, n: int, seed: int, max_depth: float
         # prior (a) is a least-squares fit to the truth that includes a constant: aligning it again is the identity
         "ramp": raydist_scores(fit_least_squares(ramp_bowl_basis(b, h, w), raydist, mask), raydist, mask, max_depth),
         "mean map": raydist_scores(mean_map.expand(b, h, w), raydist, mask, max_depth),
+        "pooled truth": {**raydist_scores(pooled_truth(raydist, mask, block), raydist, mask, max_depth), "block": block},
         "pixels_valid": float(mask.float().mean()),
     }
 
@@ -153,14 +168,17 @@ def save_figure(path: str, rows: list[torch.Tensor], zoom: int = 3) -> None:
 
 def _print_table(lens: str, rows: dict[str, dict]) -> None:
     print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
-    print("| family | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible (<= 0.8 both) |")
-    print("|---|---|---|---|---|---|---|")
+    block = next(iter(rows.values()))["pooled truth"]["block"]
+    print(f"| family | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible (<= 0.8 both) "
+          f"| (c) truth in {block}-px blocks / (a) |")
+    print("|---|---|---|---|---|---|---|---|")
     for family, r in rows.items():
-        m, a, b = r["model"], r["ramp"], r["mean map"]
+        m, a, b, c = r["model"], r["ramp"], r["mean map"], r["pooled truth"]
         ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
         ok = "yes" if max(ra, rb) <= CREDIBLE else "no"
         print(f"| {family} | {m['abs_rel']:.3f} / {m['delta1']:.3f} | {a['abs_rel']:.3f} / {a['delta1']:.3f} | "
-              f"{b['abs_rel']:.3f} / {b['delta1']:.3f} | {ra:.2f} | {rb:.2f} | {ok} |", flush=True)
+              f"{b['abs_rel']:.3f} / {b['delta1']:.3f} | {ra:.2f} | {rb:.2f} | {ok} | "
+              f"{c['abs_rel']:.3f} ({c['abs_rel'] / a['abs_rel']:.2f}) |", flush=True)
 
 
 def main() -> None:
@@ -176,6 +194,9 @@ def main() -> None:
     parser.add_argument("--texture-jitter", type=float, default=0.0, metavar="J",
                         help="multiply each surface's texture world size by exp(U(-J, J)): tests whether the model "
                              "reads distance off known texture sizes (default 0: as rendered)")
+    parser.add_argument("--block", type=int, default=16,
+                        help="reference (c): the truth averaged in blocks of this many pixels, i.e. what a model that "
+                             "knows depth only at that coarse scale scores (default %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument("--figure", default=None,
@@ -194,6 +215,8 @@ def main() -> None:
         raise SystemExit(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
     if not 0 <= args.texture_jitter <= 3:
         raise SystemExit(f"--texture-jitter {args.texture_jitter}; expected a value in [0, 3] (log of the largest factor)")
+    if not 1 <= args.block <= args.size:
+        raise SystemExit(f"--block {args.block}; expected a block side in pixels between 1 and --size {args.size}")
     model = load_sandbox_model(args.weights)
     lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
     lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
@@ -201,7 +224,8 @@ def main() -> None:
           f"seed {args.seed}, cap {args.max_depth:g} m, texture jitter {args.texture_jitter:g}, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
     results, t0 = {}, time.time()
     for lens, camera in lenses.items():
-        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter)
+        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter,
+                                       args.block)
                           for f in families}
         _print_table(lens, results[lens])
     if args.figure:

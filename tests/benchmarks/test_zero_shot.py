@@ -39,9 +39,28 @@ def test_main_scores_model_and_priors_and_refuses_a_bad_jitter(tmp_path, monkeyp
     zero_shot.main()
     row = json.loads(out.read_text())["results"]["pinhole 70°"]["room"]
     assert row["model"]["images"] == 3 and {"ramp", "mean map"} <= set(row)
+    assert row["pooled truth"]["block"] == 16 and row["pooled truth"]["abs_rel"] < row["ramp"]["abs_rel"]
     assert "texture jitter 0.5" in capsys.readouterr().out
     from PIL import Image
     assert Image.open(tmp_path / "f.png").size == (8 * 32 * 3, 3 * 32 * 3)  # 8 renders; image, truth, prediction
     monkeypatch.setattr(sys, "argv", [*argv[:-4], "--texture-jitter", "-1"])
     with pytest.raises(SystemExit, match="texture-jitter -1"):
+        zero_shot.main()
+
+
+def test_pooled_truth_is_exact_on_blockwise_constant_depth_and_coarsens_detail():
+    mask = torch.ones(1, 8, 8, dtype=torch.bool)
+    blocks = torch.tensor([[1.0, 2.0], [4.0, 8.0]]).repeat_interleave(4, 0).repeat_interleave(4, 1)[None]
+    pooled = zero_shot.pooled_truth(blocks, mask, 4)
+    assert torch.allclose(pooled[:, :2, :2], torch.full((1, 2, 2), 1.0))  # the corners keep their block's 1 / depth
+    assert torch.allclose(pooled[:, 6:, 6:], torch.full((1, 2, 2), 1 / 8))
+    checker = 1 + (torch.arange(8)[:, None] + torch.arange(8)[None]).remainder(2).float()[None]  # depths 1 and 2
+    mask[0, 0, 0] = False  # an invalid pixel does not count towards its block's mean
+    coarse = zero_shot.pooled_truth(checker, mask, 8)
+    assert torch.allclose(coarse, torch.full_like(coarse, (31 * 1.0 + 32 * 0.5) / 63))
+
+
+def test_main_refuses_a_bad_block(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--size", "32", "--block", "40"])
+    with pytest.raises(SystemExit, match="--block 40"):
         zero_shot.main()
