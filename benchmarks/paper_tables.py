@@ -49,8 +49,11 @@ VARIANTS = {
     "tokens-fov-sampler": ("tokens", {"camera_kind": "fov", "fov_range": (100.0, 140.0)}),
     "tokens-lr1e-2": ("tokens", {"lr": 1e-2}),
     "tokens-m32": ("tokens", {"m": 32}),
+    # The decoder adapter of issue 17, trained by the same self-supervised recipe:
+    "decoder-lora": ("tokens", {"adapt": "decoder", "decoder_kind": "lora"}),
+    "tokens+decoder-lora": ("tokens", {"adapt": "tokens+decoder", "decoder_kind": "lora"}),
 }
-KNOBS = ["tokens-fov-sampler", "tokens-lr1e-2", "tokens-m32"]
+KNOBS = ["tokens-fov-sampler", "tokens-lr1e-2", "tokens-m32", "decoder-lora", "tokens+decoder-lora"]
 FISHEYE = ["kb-paper", "kb-120", "kb-160", "unified-150"]
 
 
@@ -154,7 +157,9 @@ def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
     if knobs:
         lines += ["", "## Knobs beyond the paper: share of the fisheye gap closed (AbsRel)", "",
                   "`tokens-fov-sampler`: training warps from the FOV sampler (equidistant-ish 100–140°) instead of the "
-                  "paper's coefficients; `tokens-lr1e-2`: 10× the learning rate; `tokens-m32`: 32 tokens per block.", "",
+                  "paper's coefficients; `tokens-lr1e-2`: 10× the learning rate; `tokens-m32`: 32 tokens per block; "
+                  "`decoder-lora`: a switchable LoRA r = 4 on the decoder instead of tokens (`--adapt decoder "
+                  "--decoder-kind lora`); `tokens+decoder-lora`: both (`--adapt tokens+decoder`).", "",
                   "| test set | " + " | ".join(["tokens (paper)"] + knobs) + " |", "|---|" + "---|" * (len(knobs) + 1)]
         for family in ("room", "street"):
             for kind in FISHEYE:
