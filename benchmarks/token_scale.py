@@ -27,7 +27,10 @@ ROWS = ("oracle: tokens m=8", "recipe (paper)", "oracle: decoder LoRA r=4 (switc
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", nargs=2, action="append", required=True, metavar=("LADDER_JSON", "WEIGHTS"))
+    p.add_argument("--run", nargs=2, action="append", default=[], metavar=("LADDER_JSON", "WEIGHTS"))
+    p.add_argument("--recorded", nargs=2, action="append", default=[], metavar=("RESULTS_JSON", "SIZE"),
+                   help="a size recorded in a results file of an earlier session (benchmarks/RESULTS_scale.json: "
+                        "its key, e.g. 22.7M, is the parameter count) whose weights were not kept")
     p.add_argument("--rows", nargs="+", default=list(ROWS), help="ladder rows to compare (default %(default)s)")
     p.add_argument("--families", nargs="+", default=["room", "street"])
     p.add_argument("--lenses", nargs="+", default=["kb-120", "kb-160"])
@@ -35,12 +38,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def summarize(runs: list[tuple[str, str]], rows: list[str], families: list[str], lenses: list[str]) -> list[dict]:
-    """One record per sandbox: its parameter count, base gaps and every row's share closed (per seed)."""
+def summarize(runs: list[tuple[str, str]], rows: list[str], families: list[str], lenses: list[str],
+              recorded: list[tuple[str, str]] = ()) -> list[dict]:
+    """One record per sandbox: its parameter count, base gaps and every row's share closed (per seed).
+
+    `runs` are ``(ladder JSON, weights)``; `recorded` are ``(results JSON, size key)`` of earlier sessions.
+    """
+    found = [(path, weights, json.loads(Path(path).read_text()), None) for path, weights in runs]
+    for path, key in recorded:
+        entry = json.loads(Path(path).read_text())[key]
+        found.append((f"{path}[{key}]", entry["weights"], entry["ladder"], round(float(key.rstrip("M")) * 1e6)))
     records = []
-    for ladder_path, weights in runs:
-        results = json.loads(Path(ladder_path).read_text())
-        params = sum(p.numel() for p in load_sandbox_model(weights).parameters())
+    for ladder_path, weights, results, params in found:
+        if params is None:
+            params = sum(p.numel() for p in load_sandbox_model(weights).parameters())
         rec: dict = {"ladder": ladder_path, "weights": weights, "parameters": params, "seeds": sorted(results), "rows": {}}
         first = results[sorted(results)[0]]
         rec["base"] = {f"{f}/{lens}": first["base"]["tests"][f"{f}/{lens}"]["abs_rel"] for f in families for lens in lenses}
@@ -103,10 +114,19 @@ def plot(records: list[dict], rows: list[str], families: list[str], lenses: list
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     missing = [p for run in args.run for p in run if not Path(p).is_file()]
+    missing += [path for path, _ in args.recorded if not Path(path).is_file()]
     if missing:
         print(f"token_scale: no such file {missing[0]!r}; pass a ladder results JSON and the weights it ran on", file=sys.stderr)
         return 2
-    records = summarize(args.run, args.rows, args.families, args.lenses)
+    if not args.run and not args.recorded:
+        print("token_scale: give at least one --run LADDER_JSON WEIGHTS or --recorded RESULTS_JSON SIZE", file=sys.stderr)
+        return 2
+    for path, key in args.recorded:
+        keys = list(json.loads(Path(path).read_text()))
+        if key not in keys:
+            print(f"token_scale: {path} records the sizes {keys}, not {key!r}", file=sys.stderr)
+            return 2
+    records = summarize(args.run, args.rows, args.families, args.lenses, args.recorded)
     print(table(records, args.rows, args.families, args.lenses))
     if args.plot:
         plot(records, args.rows, args.families, args.lenses, args.plot)

@@ -94,27 +94,45 @@ def config_from_args(args: argparse.Namespace, config: type[Any]) -> Any:
     return config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
-def add_dataset_options(parser: argparse.ArgumentParser, purpose: str, skip: tuple[str, ...] = ()) -> None:
-    """``--dataset NAME --root DIR`` and one flag per option of the readers of `purpose`."""
+def add_dataset_options(parser: argparse.ArgumentParser, purpose: str | tuple[str, ...],
+                        skip: tuple[str, ...] = ()) -> None:
+    """``--dataset NAME --root DIR`` and one flag per option of the readers of `purpose` (one or several)."""
     from tokenadapt.recipe.datasets import dataset_names, dataset_options
 
-    names = dataset_names(purpose)
+    purposes = (purpose,) if isinstance(purpose, str) else purpose
+    names = sorted({n for p in purposes for n in dataset_names(p)})
     group = parser.add_argument_group("dataset readers (--dataset NAME --root DIR, the owners' layouts)")
     group.add_argument("--dataset", choices=names, default=None, help="read a dataset as its owner ships it")
     group.add_argument("--root", default=None, help="the dataset's root folder (with --dataset)")
-    owners: dict[str, tuple[Any, list[str]]] = {}
+    owners: dict[str, tuple[Any, list[str], list[str]]] = {}
     for name in names:
         for o in dataset_options(name):
             if o.name not in skip:
-                owners.setdefault(o.name, (o, []))[1].append(f"{name}: {o.default}")
-    for opt_name, (o, defaults) in owners.items():
+                _, defaults, helps = owners.setdefault(o.name, (o, [], []))
+                defaults.append(f"{name}: {o.default}")
+                helps.append(f"{name}: {o.help}")
+    shared_choices = _shared_choices(names)
+    for opt_name, (o, defaults, helps) in owners.items():
         kwargs: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if o.type is bool else {
             "type": o.type, "metavar": opt_name.upper()}
-        if o.choices:
-            kwargs["choices"] = list(o.choices)
+        if shared_choices.get(opt_name):  # readers that share a flag name but not its choices check it themselves
+            kwargs["choices"] = list(shared_choices[opt_name])
             kwargs.pop("metavar", None)
         group.add_argument("--" + opt_name.replace("_", "-"), dest=f"dataset_{opt_name}", default=None,
-                           help=f"{o.help} (default {', '.join(defaults)})", **kwargs)
+                           help=f"{o.help if len(helps) == 1 else '; '.join(helps)} (default {', '.join(defaults)})",
+                           **kwargs)
+
+
+def _shared_choices(names: list[str]) -> dict[str, tuple[str, ...] | None]:
+    """Per option name, the choices every reader that has it agrees on (None: some reader takes any value)."""
+    from tokenadapt.recipe.datasets import dataset_options
+
+    out: dict[str, tuple[str, ...] | None] = {}
+    for name in names:
+        for o in dataset_options(name):
+            choices = tuple(sorted(o.choices)) if o.choices else None
+            out[o.name] = choices if out.get(o.name, choices) == choices else None
+    return out
 
 
 def dataset_from_args(args: argparse.Namespace, **fixed: Any) -> Any:
@@ -136,17 +154,21 @@ def dataset_from_args(args: argparse.Namespace, **fixed: Any) -> Any:
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     from tokenadapt.recipe.config import TrainConfig
 
-    p = sub.add_parser("train", help="train calibration tokens self-supervised on perspective images", allow_abbrev=False,
+    p = sub.add_parser("train", help="train calibration tokens self-supervised on perspective images (or on "
+                       "fisheye images with ground truth)", allow_abbrev=False,
                        description="Train calibration tokens: teacher = the model on perspective images (tokens off), "
-                       "student = the model with tokens on synthetic fisheye images, loss after undoing the warp (Eq. 3).")
+                       "student = the model with tokens on synthetic fisheye images, loss after undoing the warp (Eq. 3). "
+                       "With --data-kind fisheye: the model with tokens on fisheye images with ground truth (an "
+                       "evaluation folder or a fisheye dataset reader), scale-and-shift-invariant on inverse ray distance.")
     p.add_argument("--model", required=True, help="a local Hugging Face depth model folder (save_pretrained layout)")
-    p.add_argument("--data", default=None, help="folder of perspective images (searched recursively, jpg/png)")
+    p.add_argument("--data", default=None, help="folder of perspective images (searched recursively, jpg/png); with "
+                   "--data-kind fisheye an evaluation folder (images/, depth/, dataset.json with the camera)")
     p.add_argument("--out", required=True, help="run folder: checkpoint, log.jsonl, loss.png, tokens.safetensors")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--strict", action="store_true", help="fail on an unreadable image instead of skipping it")
     add_config_options(p, TrainConfig)
-    add_dataset_options(p, "train", skip=("size",))
+    add_dataset_options(p, ("train", "eval"), skip=("size",))
 
 
 def _angle(text: str) -> float:
@@ -282,7 +304,10 @@ def _train(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args, TrainConfig)  # every option checked before the model loads
         _one_source(args)
-        if args.dataset is not None:
+        if cfg.data_kind == "fisheye":
+            data = _fisheye_data(args)
+        elif args.dataset is not None:
+            _check_reader(args.dataset, "train", "--data-kind fisheye (it holds fisheye images with ground truth)")
             data = dataset_from_args(args, size=cfg.size)
             fov = getattr(data, "source_fov", None)
             if fov is not None and (args.dataset_camera is not None or args.dataset_fov_deg is not None):
@@ -315,6 +340,24 @@ def _train(args: argparse.Namespace) -> int:
     finally:
         if distributed:
             dist.destroy_process_group()
+
+
+def _fisheye_data(args: argparse.Namespace) -> Any:
+    """The evaluation dataset that ``--data-kind fisheye`` trains on (train_tokens wraps it at the training size)."""
+    from tokenadapt.recipe import DepthDataset
+
+    if args.dataset is None:
+        return DepthDataset(args.data)
+    _check_reader(args.dataset, "eval", "--data-kind perspective (it holds perspective images for the recipe)")
+    return dataset_from_args(args)
+
+
+def _check_reader(name: str, purpose: str, fix: str) -> None:
+    from tokenadapt.recipe.datasets import dataset_names
+
+    if name not in dataset_names(purpose):
+        kind = "perspective training images" if purpose == "train" else "fisheye images with ground truth"
+        raise ValueError(f"--dataset {name} does not read {kind}; use {fix}")
 
 
 def _one_source(args: argparse.Namespace) -> None:

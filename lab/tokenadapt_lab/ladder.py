@@ -8,6 +8,8 @@ aligned by scale and shift in inverse ray distance, binned by angle from the axi
 - **recipe** rows train the paper's way (perspective renders only, the model's own prediction as
   the target) with the options of `tokenadapt.recipe.TrainConfig` (``loss_depth``, ``axis_tilt``,
   ``source_fov``, the camera sampler);
+- **fisheye GT (library)** rows train on the oracle's renders through the library's own trainer
+  (``TrainConfig(data_kind="fisheye")``, what ``tokenadapt train --data-kind fisheye`` runs);
 - **rectify** rows need no training: undistort with the true camera, or with one whose focal
   length (and ``k1``) is off by a few percent.
 
@@ -31,7 +33,7 @@ from torch import nn
 
 from tokenadapt.attach import add_calibration_tokens
 from tokenadapt.fisheye import KannalaBrandt, Pinhole
-from tokenadapt.recipe import DEFAULT_SOURCE_FOV, TrainConfig, train_tokens
+from tokenadapt.recipe import DEFAULT_SOURCE_FOV, DatasetMeta, TrainConfig, train_tokens
 from tokenadapt.recipe.baselines import rectify
 from tokenadapt.synthetic import SandboxDepthModel, SyntheticDepthDataset
 from tokenadapt_lab.experiment import TestSet, sandbox_adapter, score
@@ -215,10 +217,18 @@ RECIPES: dict[str, dict[str, Any]] = {
     "recipe full fine-tuning": {"method": "finetune"},
 }
 
+# rows through the library's own trainer for fisheye ground truth (TrainConfig(data_kind="fisheye")), on the
+# oracle's renders: what `tokenadapt train --data-kind fisheye` gives (epoch order instead of the oracle's
+# draws with replacement; the same loss, lr and steps)
+GROUND_TRUTH: dict[str, dict[str, Any]] = {
+    "fisheye GT (library): tokens m=8": {},
+    "fisheye GT (library): tokens m=8 + decoder LoRA r=4": {"adapt": "tokens+decoder", "decoder_kind": "lora"},
+}
+
 RECTIFY: dict[str, float] = {"rectify (true camera)": 0.0, "rectify f +5%": 0.05, "rectify f -5%": -0.05,
                              "rectify f +10%": 0.10, "rectify f -10%": -0.10}
 
-ROWS = ["base", *[f"oracle: {k}" for k in ADAPTERS], *RECIPES, *RECTIFY]
+ROWS = ["base", *[f"oracle: {k}" for k in ADAPTERS], *RECIPES, *GROUND_TRUTH, *RECTIFY]
 
 
 def _oracle_train(adapter: Any, trainable: Trainable, sets: Sets, cfg: LadderConfig, lr: float) -> float:
@@ -300,6 +310,8 @@ def run_row(row: str, base: SandboxDepthModel, sets: Sets, cfg: LadderConfig) ->
         tests = _score_all(adapter, sets, cfg, trainable.on, trainable.off)
     elif row in RECIPES:
         tests, info = _recipe_row(row, model, adapter, sets, cfg)
+    elif row in GROUND_TRUTH:
+        tests, info = _ground_truth_row(row, model, adapter, sets, cfg)
     else:
         raise ValueError(f"row={row!r}; use one of {ROWS}")
     return {"tests": tests, **info, "seconds": time.perf_counter() - started}
@@ -324,6 +336,39 @@ def _recipe_row(row: str, model: nn.Module, adapter: Any, sets: Sets, cfg: Ladde
         n = sum(p.numel() for p in model.parameters())
         return tests, {"trained_parameters": n, "switchable": False}
 
+    tests = _score_all(adapter, sets, cfg, _using(tokens), tokens.disabled)
+    return tests, {"trained_parameters": tokens.num_parameters(), "switchable": True}
+
+
+class _OracleRenders(torch.utils.data.Dataset):
+    """The oracle's stacked fisheye renders as an evaluation dataset (ray distance, 0 where invalid)."""
+
+    meta = DatasetMeta(depth_kind="raydist")
+
+    def __init__(self, stacked: dict[str, torch.Tensor]) -> None:
+        self.stacked = stacked
+
+    def __len__(self) -> int:
+        return self.stacked["image"].shape[0]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        valid = self.stacked["valid"][i]
+        return {"image": self.stacked["image"][i].float() / 255,
+                "depth": torch.where(valid, self.stacked["raydist"][i], torch.zeros(()))}
+
+
+def _ground_truth_row(row: str, model: nn.Module, adapter: Any, sets: Sets, cfg: LadderConfig) -> tuple[dict, dict]:
+    overrides = GROUND_TRUTH[row]
+    kind = "lora" if overrides.get("decoder_kind") == "lora" else "tokens"
+    train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, size=(cfg.size, cfg.size), m=8, lr=cfg.lr[kind],
+                            seed=cfg.seed, log_every=50, checkpoint_every=cfg.steps, set_name="fisheye",
+                            data_kind="fisheye", **overrides)
+    with tempfile.TemporaryDirectory() as tmp:
+        train_tokens(adapter, _OracleRenders(sets.oracle), tmp, train_cfg, progress=False)
+    model.eval()
+    from tokenadapt.tokens import get_calibration_tokens
+
+    tokens = get_calibration_tokens(model)
     tests = _score_all(adapter, sets, cfg, _using(tokens), tokens.disabled)
     return tests, {"trained_parameters": tokens.num_parameters(), "switchable": True}
 

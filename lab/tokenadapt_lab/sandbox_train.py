@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
-from tokenadapt.recipe import fit_scale_shift, mean_scores, score_batch
+from tokenadapt.recipe import mean_scores, score_batch
+from tokenadapt.recipe.loss import gradient_matching_loss, normalized_disparity, ssi_loss
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
@@ -48,45 +48,6 @@ class SandboxTrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-def normalized_disparity(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``1 / depth`` on ``mask`` (0 elsewhere), divided per image by its masked mean."""
-    disp = torch.where(mask, 1.0 / depth.clamp_min(1e-3), torch.zeros_like(depth))
-    mean = disp.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
-    return disp / mean.clamp_min(1e-6)[:, None, None]
-
-
-def ssi_loss(pred: torch.Tensor, gt_disp: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """MiDaS scale-and-shift-invariant MSE in disparity space.
-
-    Args:
-        pred: ``(B, H, W)`` predicted disparity.
-        gt_disp: ``(B, H, W)`` ground-truth disparity (any per-image scale).
-        mask: ``(B, H, W)`` bool pixels with ground truth.
-
-    Returns:
-        ``(loss, aligned)``: the scalar loss and the aligned prediction ``(B, H, W)``.
-    """
-    scale, shift = fit_scale_shift(pred, gt_disp, mask)  # (B,), (B,)
-    aligned = scale[:, None, None] * pred + shift[:, None, None]
-    m = mask.float()
-    err = ((aligned - gt_disp) ** 2 * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1)
-    return err.mean(), aligned
-
-
-def gradient_matching_loss(aligned: torch.Tensor, gt_disp: torch.Tensor, mask: torch.Tensor, scales: int = 4) -> torch.Tensor:
-    """MiDaS multi-scale gradient matching on the aligned residual ``(B, H, W)``; a scalar."""
-    total = aligned.new_zeros(())
-    res, m = aligned - gt_disp, mask.float()
-    for _ in range(scales):
-        dx = (res[:, :, 1:] - res[:, :, :-1]).abs() * m[:, :, 1:] * m[:, :, :-1]
-        dy = (res[:, 1:] - res[:, :-1]).abs() * m[:, 1:] * m[:, :-1]
-        total = total + (dx.sum() + dy.sum()) / m.sum().clamp_min(1)
-        res = F.avg_pool2d((res * m)[:, None], 2)[:, 0]
-        cnt = F.avg_pool2d(m[:, None], 2)[:, 0]
-        res, m = res / cnt.clamp_min(1e-6), (cnt > 0.99).float()
-    return total / scales
 
 
 def _render_set(cfg: SandboxTrainConfig, n: int, seed: int, progress: bool) -> dict[str, torch.Tensor]:

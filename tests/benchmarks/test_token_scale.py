@@ -44,3 +44,14 @@ def test_main_writes_the_plot_and_refuses_a_missing_file(runs, tmp_path, capsys)
     assert (tmp_path / "p.png").stat().st_size > 1000
     assert token_scale.main(["--run", str(tmp_path / "nope.json"), runs[0][1]]) == 2
     assert "nope.json" in capsys.readouterr().err
+
+
+def test_sizes_recorded_by_an_earlier_session_join_the_table(runs, tmp_path, capsys):
+    recorded = {"9.5M": {"weights": "runs/gone.safetensors", "ladder": json.loads(open(runs[1][0]).read())}}
+    (tmp_path / "scale.json").write_text(json.dumps(recorded))
+    records = token_scale.summarize(runs, ["oracle: tokens m=8"], ["room"], ["kb-160"], [(str(tmp_path / "scale.json"), "9.5M")])
+    assert [r["parameters"] for r in records][-1] == 9_500_000 and records[-1]["seeds"] == ["0", "1"]
+    argv = ["--recorded", str(tmp_path / "scale.json"), "22.7M", "--rows", "oracle: tokens m=8"]
+    assert token_scale.main(argv) == 2
+    assert "records the sizes ['9.5M'], not '22.7M'" in capsys.readouterr().err
+    assert token_scale.main([]) == 2

@@ -8,6 +8,8 @@ from tokenadapt.recipe.align import align, align_fit, default_alignment, fit_sca
 from tokenadapt.recipe.config import DEFAULT_SOURCE_FOV, TrainConfig
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset, ImageFolder, as_image_dataset, resize_crop
 from tokenadapt.recipe.evaluate import EvalReport, evaluate, evaluate_adapter
+from tokenadapt.recipe.fisheye_data import FisheyeDepthSet
+from tokenadapt.recipe.loss import fisheye_depth_loss
 from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, depth_metrics, mean_metrics, valid_mask
 from tokenadapt.recipe.predict import colorize, infer, predict
 from tokenadapt.recipe.protocol import DEFAULT_ANGLE_BINS, ScoreOptions, pixel_angles, to_depth
@@ -22,6 +24,7 @@ __all__ = [
     "DatasetMeta",
     "DepthDataset",
     "EvalReport",
+    "FisheyeDepthSet",
     "ImageFolder",
     "ScoreOptions",
     "TrainConfig",
@@ -38,6 +41,7 @@ __all__ = [
     "depth_metrics",
     "evaluate",
     "evaluate_adapter",
+    "fisheye_depth_loss",
     "fit_scale",
     "fit_scale_shift",
     "infer",

@@ -20,15 +20,19 @@ __all__ = ["main_thread", "parameter_counts", "plot_losses", "progress_bar", "ru
 def run_metadata(run: TrainingRun, data: Dataset) -> dict[str, Any]:
     model = run.model
     cfg = run.cfg
+    fisheye = cfg.data_kind == "fisheye"
     return {
         "base_model": f"{type(model).__module__}.{type(model).__qualname__}",
         "base_model_path": str(getattr(getattr(model, "config", None), "_name_or_path", "") or ""),
         "data": str(getattr(data, "root", type(data).__name__)),
         "data_size": len(data),  # type: ignore[arg-type]
-        "camera_sampler": {"kind": cfg.camera_kind, "coeff_range": cfg.coeff_range, "fov_range": cfg.fov_range,
-                           "fit": cfg.fit, "source_fov": cfg.source_fov},
+        "data_kind": cfg.data_kind,
+        # fisheye ground truth is not synthesized: no camera sampler, and its own loss
+        "camera_sampler": None if fisheye else {"kind": cfg.camera_kind, "coeff_range": cfg.coeff_range,
+                                                "fov_range": cfg.fov_range, "fit": cfg.fit, "source_fov": cfg.source_fov},
         "steps": run.step,
-        "loss": cfg.loss, "loss_frame": cfg.loss_frame, "supervised": cfg.supervised,
+        "loss": "fisheye_depth_loss" if fisheye else cfg.loss, "loss_frame": None if fisheye else cfg.loss_frame,
+        "supervised": cfg.supervised,
         "size": list(cfg.size), "lr": cfg.lr, "world_size": run.world, "seed": cfg.seed,
         **parameter_counts(run),
     }

@@ -28,6 +28,10 @@ __all__ = ["DEFAULT_SOURCE_FOV", "TrainConfig", "option"]
 # better; the paper trains on NYUv2 / Hypersim / Waymo front cameras, 55-65 degrees wide.
 DEFAULT_SOURCE_FOV = 60.0
 
+# Options of the paper's synthesis and undo loss, which data_kind="fisheye" has no use for.
+SYNTHESIS_ONLY = ("supervised", "loss", "loss_frame", "loss_depth", "axis_tilt", "source_fov", "camera_kind",
+                  "coeff_range", "fov_range", "fit", "teacher_cache_gb")
+
 _TUPLES = ("betas", "size", "layers", "coeff_range", "fov_range", "axis_tilt")
 
 
@@ -74,6 +78,10 @@ class TrainConfig:
         (0.0, 0.0), "fisheye axis turned from the source's by an angle uniform in LOW..HIGH degrees (random "
         "direction), so perspective content reaches the fisheye periphery; needs --loss-depth raydist")
     supervised: bool = option(False, "ground-truth depth as the target (needs a dataset with depth)")
+    data_kind: Literal["perspective", "fisheye"] = option(
+        "perspective", "perspective: images warped to random fisheye cameras, the model's own prediction as the "
+        "target (paper); fisheye: fisheye images with ground truth (an evaluation folder or reader), trained "
+        "scale-and-shift-invariantly on inverse ray distance, no synthesis")
     method: Literal["tokens", "finetune"] = option("tokens", "tokens, or finetune: the full fine-tuning baseline")
     source_fov: float = option(DEFAULT_SOURCE_FOV, "horizontal FOV (degrees) of the perspective training images")
     camera_kind: Literal["paper", "fov"] = option(
@@ -110,6 +118,7 @@ class TrainConfig:
             if getattr(self, name) not in options:
                 raise ValueError(f"{name}={getattr(self, name)!r}; use one of {list(options)}")
         self._check_adapt()
+        self._check_data_kind()
         if not (isinstance(self.teacher_cache_gb, (int, float)) and self.teacher_cache_gb >= 0):
             raise ValueError(f"teacher_cache_gb={self.teacher_cache_gb!r}; expected GiB >= 0 (0 turns the cache off)")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -141,6 +150,20 @@ class TrainConfig:
             raise ValueError(f"adapt={self.adapt!r} with method='finetune': fine-tuning trains every weight; "
                              "use method='tokens' with a decoder adapter, or adapt='tokens'")
 
+    def _check_data_kind(self) -> None:
+        if self.data_kind not in ("perspective", "fisheye"):
+            raise ValueError(f"data_kind={self.data_kind!r}; use one of ['perspective', 'fisheye']")
+        if self.data_kind == "perspective":
+            return
+        defaults = {f.name: f.default for f in fields(self)}
+        changed = [f"{name}={getattr(self, name)!r}" for name in SYNTHESIS_ONLY
+                   if _as_tuple(getattr(self, name)) != defaults[name]]
+        if changed:
+            raise ValueError(
+                f"data_kind='fisheye' trains on the fisheye images and their ground truth (no synthesis, no teacher), "
+                f"so {', '.join(changed)} do(es) not apply; leave them at their defaults (the loss is "
+                "tokenadapt.recipe.loss.fisheye_depth_loss), or use data_kind='perspective'")
+
     @staticmethod
     def _check_range(name: str, value: tuple[float, float], low: float, high: float) -> None:
         if len(value) != 2 or not low <= value[0] <= value[1] <= high:
@@ -152,6 +175,10 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         return strict_from_dict(cls, data, what="training options", tuples=_TUPLES)
+
+
+def _as_tuple(value: Any) -> Any:
+    return tuple(value) if isinstance(value, list) else value
 
 
 def _check_types(cfg: object) -> None:

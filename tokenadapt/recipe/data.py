@@ -279,7 +279,8 @@ def resize_crop(image: torch.Tensor, size: tuple[int, int], *, offset: tuple[flo
     return x if batched else x[0]
 
 
-def _check_size(size: Any) -> tuple[int, int]:
+def image_size(size: Any) -> tuple[int, int]:
+    """``(height, width)`` from one int or a pair of positive ints; anything else is refused."""
     if isinstance(size, int):
         size = (size, size)
     if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
@@ -312,7 +313,7 @@ class ImageFolder(Dataset):
         strict: bool = False,
     ) -> None:
         self.root = Path(root)
-        self.size = _check_size(size)
+        self.size = image_size(size)
         if crop not in ("center", "random"):
             raise ValueError(f"crop={crop!r}; expected 'center' or 'random'")
         self.crop = crop
@@ -398,7 +399,7 @@ def as_image_dataset(
         **folder_kwargs: passed to :class:`ImageFolder` (``crop``, ``strict``).
     """
     if isinstance(source, Dataset):
-        return _ImagesOf(source, _check_size(size) if size is not None else None)
+        return _ImagesOf(source, image_size(size) if size is not None else None)
     if isinstance(source, (str, os.PathLike)):
         if size is None:
             raise ValueError("size=(height, width) is needed to read an image folder")

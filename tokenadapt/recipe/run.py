@@ -11,6 +11,10 @@ The step (paper Sec. 3.2), for a batch of perspective images ``I`` ``(B, 3, H, W
    (warp the teacher instead, supplement Sec. A); ``supervised=True`` (ground-truth depth
    as the target, supplement).
 
+With ``data_kind="fisheye"`` the batch holds fisheye images with ground truth
+(`tokenadapt.recipe.fisheye_data`): no teacher and no warps, the student's prediction is compared
+with the inverse ray distance by `tokenadapt.recipe.loss.fisheye_depth_loss`.
+
 Under ``torchrun`` each rank trains on its own shard; token gradients are all-reduced so every
 rank holds identical tokens after every step; only rank 0 writes.
 """
@@ -44,7 +48,7 @@ from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.files import atomic_write
 from tokenadapt.recipe.fingerprint import describe_difference, run_fingerprint
 from tokenadapt.recipe.lean import lean_frozen_convs, restore_convs
-from tokenadapt.recipe.loss import masked_loss
+from tokenadapt.recipe.loss import fisheye_depth_loss, masked_loss
 from tokenadapt.recipe.teacher_cache import TeacherCache
 from tokenadapt.tokens import get_calibration_tokens
 
@@ -97,9 +101,12 @@ class TrainingRun:
             self.teacher = None
         else:
             self.tokens, self.lean = None, []
-            # The teacher must stay the original model while the student's weights move.
-            self.teacher = copy.deepcopy(adapter)
-            self.teacher.model.requires_grad_(False).eval()
+            # The teacher must stay the original model while the student's weights move
+            # (ground-truth fisheye training has no teacher: no second copy in memory).
+            self.teacher = None
+            if cfg.data_kind == "perspective":
+                self.teacher = copy.deepcopy(adapter)
+                self.teacher.model.requires_grad_(False).eval()
             self.params = list(self.model.parameters())
             for p in self.params:
                 p.requires_grad_(True)
@@ -194,6 +201,8 @@ class TrainingRun:
         return self.teacher(images).float()
 
     def loss(self, batch: Any) -> torch.Tensor:
+        if self.cfg.data_kind == "fisheye":
+            return self._fisheye_loss(batch)
         raw = batch["image"] if isinstance(batch, dict) else batch
         images = raw.to(self.adapter.device, self.adapter.dtype)  # (B, 3, H, W)
         # The camera stream is a pure function of (seed, rank, step): resume is exact on every rank.
@@ -223,6 +232,18 @@ class TrainingRun:
             target, t_valid = perspective_to_fisheye(target[:, None], source, cameras, mode="nearest", rotation=turn)
             target, pred, valid = target[:, 0], student, fish_valid & t_valid
         return masked_loss(pred, target, valid, self.cfg.loss)
+
+    def _fisheye_loss(self, batch: Any) -> torch.Tensor:
+        """The student on fisheye images against their ground truth (tokens on, nothing warped)."""
+        if not isinstance(batch, dict) or "inv_raydist" not in batch or "valid" not in batch:
+            raise ValueError("data_kind='fisheye' needs batches of tokenadapt.recipe.FisheyeDepthSet items "
+                             "(image, inv_raydist, valid); train_tokens wraps an evaluation dataset in one")
+        images = batch["image"].to(self.adapter.device, self.adapter.dtype)  # (B, 3, H, W)
+        target = batch["inv_raydist"].to(self.adapter.device, torch.float32)  # (B, H, W)
+        valid = batch["valid"].to(self.adapter.device)
+        with self._autocast():
+            pred = self.adapter(images).float()  # (B, H, W)
+        return fisheye_depth_loss(pred, target, valid, self.adapter.output_kind)
 
     def axis_rotations(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
         """``(n, 3, 3)`` rotations taking fisheye-frame rays into the source's frame, or None (no turn).

@@ -28,6 +28,7 @@ from tokenadapt.recipe.artifacts import main_thread, plot_losses, progress_bar, 
 from tokenadapt.recipe.config import TrainConfig
 from tokenadapt.recipe.errors import unreadable
 from tokenadapt.recipe.files import save_json
+from tokenadapt.recipe.fisheye_data import fisheye_training_data
 from tokenadapt.recipe.run import TrainingError, TrainingRun
 from tokenadapt.tokens import get_calibration_tokens
 
@@ -48,7 +49,7 @@ class TrainResult:
 
 def train_tokens(
     model: DepthAdapter | nn.Module,
-    data: Dataset,
+    data: Dataset | str | Path,
     out_dir: str | Path,
     config: TrainConfig | None = None,
     *,
@@ -56,12 +57,16 @@ def train_tokens(
     progress: bool = True,
     **overrides: Any,
 ) -> TrainResult:
-    """Train calibration tokens (or, with ``method="finetune"``, the whole model) on perspective images.
+    """Train calibration tokens (or, with ``method="finetune"``, the whole model) on perspective images,
+    or, with ``data_kind="fisheye"``, on fisheye images with ground truth.
 
     Args:
         model: a `DepthAdapter` or a model `as_adapter` knows.
         data: a torch Dataset of ``(3, H, W)`` images in [0, 1] at ``config.size``, or dicts
             with ``"image"`` (and ``"depth"`` for ``supervised``); see `as_image_dataset`.
+            With ``data_kind="fisheye"``: an evaluation folder path or dataset (items with
+            ``"image"`` and ``"depth"``, and a ``meta`` saying what the depth is), wrapped in a
+            `FisheyeDepthSet` at ``config.size`` (or such a set).
         out_dir: where the checkpoint, ``log.jsonl``, ``loss.png`` and the result go.
         config: a `TrainConfig`; keyword `overrides` replace its fields.
         resume: continue from ``out_dir/checkpoint.pt`` exactly where it stopped.
@@ -84,6 +89,8 @@ def train_tokens(
     cfg = replace(config or TrainConfig(), **overrides)
     adapter = as_adapter(model)
     out = Path(out_dir)
+    if cfg.data_kind == "fisheye":
+        data = fisheye_training_data(data, cfg.size)
     _check_start(adapter, data, cfg, out, resume)  # validate, then act: nothing created or attached yet
     created = _first_missing(out)
     before = _attach_state(adapter.model)
