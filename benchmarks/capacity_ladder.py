@@ -110,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
     merged = {seed: dict(rows) for seed, rows in results.items()}
     for extra in args.merge:
-        for seed, rows in json.loads(extra.read_text()).items():
+        loaded = json.loads(extra.read_text())
+        # a committed results file (benchmarks/RESULTS_ladder_*.json) keeps the seeds under "seeds"
+        for seed, rows in loaded.get("seeds", loaded).items():
             merged.setdefault(seed, {}).update({k: v for k, v in rows.items() if k not in merged.get(seed, {})})
     print(table(merged, cfg))
     return 0

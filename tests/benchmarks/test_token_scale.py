@@ -1,6 +1,7 @@
 """benchmarks/token_scale.py: the share of the gap per sandbox size, from ladder results files."""
 
 import json
+from pathlib import Path
 
 import pytest
 import token_scale
@@ -47,7 +48,7 @@ def test_main_writes_the_plot_and_refuses_a_missing_file(runs, tmp_path, capsys)
 
 
 def test_sizes_recorded_by_an_earlier_session_join_the_table(runs, tmp_path, capsys):
-    recorded = {"9.5M": {"weights": "runs/gone.safetensors", "ladder": json.loads(open(runs[1][0]).read())}}
+    recorded = {"9.5M": {"weights": "runs/gone.safetensors", "ladder": json.loads(Path(runs[1][0]).read_text())}}
     (tmp_path / "scale.json").write_text(json.dumps(recorded))
     records = token_scale.summarize(runs, ["oracle: tokens m=8"], ["room"], ["kb-160"], [(str(tmp_path / "scale.json"), "9.5M")])
     assert [r["parameters"] for r in records][-1] == 9_500_000 and records[-1]["seeds"] == ["0", "1"]

@@ -29,3 +29,24 @@ def test_rows_of_every_kind_run_and_switch_off_where_they_can():
     assert results["rectify f -5%"]["tests"]["room/kb-160"]["covered"] <= 1.0
     assert isinstance(gap_closed(results, "oracle: tokens m=8", "room", "kb-160"), float)
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # rows work on copies
+
+
+def test_ground_truth_rows_train_through_the_library_and_match_the_oracle_loss():
+    from tokenadapt.recipe.loss import fisheye_depth_loss
+    from tokenadapt_lab.ladder import _OracleRenders
+
+    torch.manual_seed(0)
+    model = SandboxDepthModel(SandboxConfig(depth=2, taps=(0, 1, 1, 1), embed_dim=48, num_heads=2)).eval()
+    cfg = LadderConfig(families=("room",), lenses=(160.0,), train_images=8, test_images=2, steps=2, batch_size=4)
+    sets = make_sets(cfg)
+    base = run_row("base", model, sets, cfg)
+    row = run_row("fisheye GT (library): tokens m=8 + decoder LoRA r=4", model, sets, cfg)
+    assert row["switchable"] and row["trained_parameters"] > 2 * 8 * 48  # tokens and the decoder's LoRA
+    assert row["tests"]["room/perspective"]["abs_rel"] == base["tests"]["room/perspective"]["abs_rel"]
+    assert row["tests"]["room/kb-160"]["abs_rel"] != base["tests"]["room/kb-160"]["abs_rel"]
+    # the renders as the library reads them give the oracle loop's target: ray distance where valid
+    item = _OracleRenders(sets.oracle)[0]
+    valid = sets.oracle["valid"][0]
+    assert torch.equal(item["depth"] > 0, valid) and torch.equal(item["depth"][valid], sets.oracle["raydist"][0][valid])
+    pred = torch.rand(1, *valid.shape)
+    assert torch.isfinite(fisheye_depth_loss(pred, 1 / item["depth"].clamp_min(1e-6)[None], valid[None], "disparity"))

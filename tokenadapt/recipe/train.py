@@ -80,7 +80,8 @@ def train_tokens(
         FileExistsError: ``out_dir`` is a file, or holds a checkpoint and ``resume`` is False.
         FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
         ValueError: options the model or the data cannot take (size, layers, batch size), or a
-            resume that does not fit the checkpoint (fewer ``steps`` than done, other options).
+            resume that does not fit the checkpoint (fewer ``steps`` than done, other options);
+            with ``data_kind="fisheye"``, ground truth stored as z-depth without a camera.
         UnreadableFileError: the checkpoint is truncated, corrupt or not a tokenadapt checkpoint.
 
     A run that fails before its first checkpoint removes the ``out_dir`` it created (a folder that
