@@ -29,8 +29,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", nargs=2, action="append", default=[], metavar=("LADDER_JSON", "WEIGHTS"))
     p.add_argument("--recorded", nargs=2, action="append", default=[], metavar=("RESULTS_JSON", "SIZE"),
-                   help="a size recorded in a results file of an earlier session (benchmarks/RESULTS_scale.json: "
-                        "its key, e.g. 22.7M, is the parameter count) whose weights were not kept")
+                   help="a size recorded in a results file (benchmarks/RESULTS_scale.json, or a session's "
+                        "RESULTS_ladder_s7.json 'scale'; its key, e.g. 22.7M, is the parameter count)")
     p.add_argument("--rows", nargs="+", default=list(ROWS), help="ladder rows to compare (default %(default)s)")
     p.add_argument("--families", nargs="+", default=["room", "street"])
     p.add_argument("--lenses", nargs="+", default=["kb-120", "kb-160"])
@@ -46,7 +46,7 @@ def summarize(runs: list[tuple[str, str]], rows: list[str], families: list[str],
     """
     found = [(path, weights, json.loads(Path(path).read_text()), None) for path, weights in runs]
     for path, key in recorded:
-        entry = json.loads(Path(path).read_text())[key]
+        entry = _sizes(path)[key]
         found.append((f"{path}[{key}]", entry["weights"], entry["ladder"], round(float(key.rstrip("M")) * 1e6)))
     records = []
     for ladder_path, weights, results, params in found:
@@ -62,6 +62,12 @@ def summarize(runs: list[tuple[str, str]], rows: list[str], families: list[str],
                                 for f in families for lens in lenses}
         records.append(rec)
     return sorted(records, key=lambda r: r["parameters"])
+
+
+def _sizes(path: str) -> dict:
+    """The sizes a results file records: RESULTS_scale.json's top level, or a session file's ``"scale"``."""
+    data = json.loads(Path(path).read_text())
+    return data.get("scale", data)
 
 
 def _stat(values: list[float]) -> str:
@@ -91,14 +97,16 @@ def plot(records: list[dict], rows: list[str], families: list[str], lenses: list
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(families), figsize=(5 * len(families), 3.8), sharey=True, squeeze=False)
+    # one y axis per family: a family whose gap is tiny swings by hundreds of percent and would flatten the others
+    fig, axes = plt.subplots(1, len(families), figsize=(5 * len(families), 3.8), squeeze=False)
     x = [rec["parameters"] / 1e6 for rec in records]
     for ax, family in zip(axes[0], families):
         for row in rows:
             for lens, style in zip(lenses, ("-o", "--s", ":^")):
-                ys = [statistics.fmean(v) * 100 if (v := [s for s in rec["rows"][row][f"{family}/{lens}"] if math.isfinite(s)])
-                      else float("nan") for rec in records]
-                ax.plot(x, ys, style, label=f"{row}, {lens}")
+                shares = [[s * 100 for s in rec["rows"][row][f"{family}/{lens}"] if math.isfinite(s)] for rec in records]
+                ys = [statistics.fmean(v) if v else float("nan") for v in shares]
+                err = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in shares]  # over seeds
+                ax.errorbar(x, ys, yerr=err, fmt=style, capsize=3, label=f"{row}, {lens}")
         ax.axhline(0, color="grey", lw=0.8)
         ax.axhline(50, color="grey", lw=0.8, ls=":")
         ax.set_xscale("log")
@@ -122,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         print("token_scale: give at least one --run LADDER_JSON WEIGHTS or --recorded RESULTS_JSON SIZE", file=sys.stderr)
         return 2
     for path, key in args.recorded:
-        keys = list(json.loads(Path(path).read_text()))
+        keys = list(_sizes(path))
         if key not in keys:
             print(f"token_scale: {path} records the sizes {keys}, not {key!r}", file=sys.stderr)
             return 2
