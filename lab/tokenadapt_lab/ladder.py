@@ -39,7 +39,7 @@ from tokenadapt.synthetic import SandboxDepthModel, SyntheticDepthDataset
 from tokenadapt_lab.experiment import TestSet, sandbox_adapter, score
 from tokenadapt_lab.sandbox_train import gradient_matching_loss, normalized_disparity, ssi_loss
 
-__all__ = ["LadderConfig", "ROWS", "gap_closed", "make_sets", "run_row"]
+__all__ = ["LadderConfig", "OracleRenders", "ROWS", "gap_closed", "make_sets", "run_row"]
 
 _ENCODER = ("patch_embed", "pos_embed", "blocks")  # the sandbox's ViT; the rest is its DPT decoder and head
 
@@ -340,7 +340,7 @@ def _recipe_row(row: str, model: nn.Module, adapter: Any, sets: Sets, cfg: Ladde
     return tests, {"trained_parameters": tokens.num_parameters(), "switchable": True}
 
 
-class _OracleRenders(torch.utils.data.Dataset):
+class OracleRenders(torch.utils.data.Dataset):
     """The oracle's stacked fisheye renders as an evaluation dataset (ray distance, 0 where invalid)."""
 
     meta = DatasetMeta(depth_kind="raydist")
@@ -364,7 +364,7 @@ def _ground_truth_row(row: str, model: nn.Module, adapter: Any, sets: Sets, cfg:
                             seed=cfg.seed, log_every=50, checkpoint_every=cfg.steps, set_name="fisheye",
                             data_kind="fisheye", **overrides)
     with tempfile.TemporaryDirectory() as tmp:
-        train_tokens(adapter, _OracleRenders(sets.oracle), tmp, train_cfg, progress=False)
+        train_tokens(adapter, OracleRenders(sets.oracle), tmp, train_cfg, progress=False)
     model.eval()
     from tokenadapt.tokens import get_calibration_tokens
 

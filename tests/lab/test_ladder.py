@@ -33,7 +33,7 @@ def test_rows_of_every_kind_run_and_switch_off_where_they_can():
 
 def test_ground_truth_rows_train_through_the_library_and_match_the_oracle_loss():
     from tokenadapt.recipe.loss import fisheye_depth_loss
-    from tokenadapt_lab.ladder import _OracleRenders
+    from tokenadapt_lab.ladder import OracleRenders
 
     torch.manual_seed(0)
     model = SandboxDepthModel(SandboxConfig(depth=2, taps=(0, 1, 1, 1), embed_dim=48, num_heads=2)).eval()
@@ -45,7 +45,7 @@ def test_ground_truth_rows_train_through_the_library_and_match_the_oracle_loss()
     assert row["tests"]["room/perspective"]["abs_rel"] == base["tests"]["room/perspective"]["abs_rel"]
     assert row["tests"]["room/kb-160"]["abs_rel"] != base["tests"]["room/kb-160"]["abs_rel"]
     # the renders as the library reads them give the oracle loop's target: ray distance where valid
-    item = _OracleRenders(sets.oracle)[0]
+    item = OracleRenders(sets.oracle)[0]
     valid = sets.oracle["valid"][0]
     assert torch.equal(item["depth"] > 0, valid) and torch.equal(item["depth"][valid], sets.oracle["raydist"][0][valid])
     pred = torch.rand(1, *valid.shape)
