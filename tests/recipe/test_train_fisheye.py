@@ -191,6 +191,7 @@ def test_training_lowers_the_ground_truth_loss_and_leaves_the_base_model_bit_exa
     assert after < 0.75 * before, (before, after)
     meta = ta.read_metadata(result.tokens_path)
     assert meta["data_kind"] == "fisheye" and meta["camera_sampler"] is None and meta["loss"] == "fisheye_depth_loss"
+    assert meta["data"] == "FisheyeDepthSet"  # a dataset without a folder is named by its type
     root = _folder(tmp_path / "data", n=4)
     train_tokens(tiny_depth_model(), root, tmp_path / "folder", _cfg(steps=1), progress=False)
     assert ta.read_metadata(tmp_path / "folder" / "tokens.safetensors")["data"] == str(root)

@@ -69,7 +69,8 @@ class FisheyeDepthSet(Dataset):
                 "distance (z-depth does not exist past 90 degrees), and turning z-depth into ray distance needs each "
                 'pixel\'s ray. Add "camera" to its dataset.json (see tokenadapt.recipe.data), pass camera=, or store '
                 'ray distance with "depth_kind": "raydist"')
-        self.root = getattr(self.dataset, "root", None)  # the token file's metadata names it
+        if getattr(self.dataset, "root", None) is not None:
+            self.root = self.dataset.root  # the token file's metadata names the folder it trained on
         self._cos: tuple[torch.Tensor, torch.Tensor] | None = None  # (cos, has_ray) at the camera's size
 
     def _name(self) -> str:
