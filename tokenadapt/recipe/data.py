@@ -269,14 +269,23 @@ def resize_crop(image: torch.Tensor, size: tuple[int, int], *, offset: tuple[flo
     batched = image.ndim == 4
     x = image if batched else image[None]
     height, width = x.shape[-2:]
-    scale = max(size[0] / height, size[1] / width)
-    resized = (max(size[0], math.ceil(height * scale - 1e-6)), max(size[1], math.ceil(width * scale - 1e-6)))
+    resized, top, left = cover_crop(height, width, size, offset=offset)
     if resized != (height, width):
         x = F.interpolate(x, size=resized, mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
-    top = round((resized[0] - size[0]) * offset[0])
-    left = round((resized[1] - size[1]) * offset[1])
     x = x[..., top : top + size[0], left : left + size[1]]
     return x if batched else x[0]
+
+
+def cover_crop(height: int, width: int, size: tuple[int, int], *,
+               offset: tuple[float, float] = (0.5, 0.5)) -> tuple[tuple[int, int], int, int]:
+    """The geometry of `resize_crop`: the ``(h, w)`` that covers ``size``, and the crop's ``top, left`` in it.
+
+    >>> cover_crop(40, 80, (28, 28))
+    ((28, 56), 0, 14)
+    """
+    scale = max(size[0] / height, size[1] / width)
+    resized = (max(size[0], math.ceil(height * scale - 1e-6)), max(size[1], math.ceil(width * scale - 1e-6)))
+    return resized, round((resized[0] - size[0]) * offset[0]), round((resized[1] - size[1]) * offset[1])
 
 
 def image_size(size: Any) -> tuple[int, int]:

@@ -22,7 +22,6 @@ each output pixel (``area``), so sparse LiDAR points survive a resize instead of
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Any
 
@@ -30,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from tokenadapt.recipe.data import DatasetMeta, DepthDataset, camera_from_dict, image_size, resize_crop
+from tokenadapt.recipe.data import DatasetMeta, DepthDataset, camera_from_dict, cover_crop, image_size, resize_crop
 from tokenadapt.recipe.protocol import pixel_angles, to_depth
 
 __all__ = ["FisheyeDepthSet", "fisheye_training_data"]
@@ -125,15 +124,13 @@ def _resize_masked(values: torch.Tensor, valid: torch.Tensor, size: tuple[int, i
     ([[3.0]], [[True]])
     """
     height, width = values.shape
-    scale = max(size[0] / height, size[1] / width)
-    resized = (max(size[0], math.ceil(height * scale - 1e-6)), max(size[1], math.ceil(width * scale - 1e-6)))
+    resized, top, left = cover_crop(height, width, size)
     if resized != (height, width):
         w = valid.to(values.dtype)[None, None]
         total = F.interpolate(values[None, None] * w, size=resized, mode="area")[0, 0]
         count = F.interpolate(w, size=resized, mode="area")[0, 0]
         valid = count > 0
         values = torch.where(valid, total / count.clamp_min(1e-12), torch.zeros_like(total))
-    top, left = round((resized[0] - size[0]) * 0.5), round((resized[1] - size[1]) * 0.5)
     crop = (slice(top, top + size[0]), slice(left, left + size[1]))
     return values[crop].contiguous(), valid[crop].contiguous()
 

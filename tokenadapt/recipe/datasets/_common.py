@@ -4,7 +4,6 @@ the same way) and the evaluation-dataset base class."""
 from __future__ import annotations
 
 import abc
-import math
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,7 @@ import torch
 from torch.utils.data import Dataset
 
 from tokenadapt.fisheye import Camera
-from tokenadapt.recipe.data import DatasetMeta, resize_crop
+from tokenadapt.recipe.data import DatasetMeta, cover_crop, resize_crop
 
 
 def parse_size(size: Any) -> tuple[int, int] | None:
@@ -43,10 +42,8 @@ class Geometry:
         if size is None:
             self.size, self.resized, self.offset = (height, width), (height, width), (0, 0)
             return
-        scale = max(size[0] / height, size[1] / width)
-        resized = (max(size[0], math.ceil(height * scale - 1e-6)), max(size[1], math.ceil(width * scale - 1e-6)))
-        self.size, self.resized = size, resized
-        self.offset = (round((resized[0] - size[0]) * 0.5), round((resized[1] - size[1]) * 0.5))
+        self.resized, top, left = cover_crop(height, width, size)
+        self.size, self.offset = size, (top, left)
 
     @property
     def identity(self) -> bool:
