@@ -35,9 +35,9 @@ from tokenadapt.attach import add_calibration_tokens
 from tokenadapt.fisheye import KannalaBrandt, Pinhole
 from tokenadapt.recipe import DEFAULT_SOURCE_FOV, DatasetMeta, TrainConfig, train_tokens
 from tokenadapt.recipe.baselines import rectify
+from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, normalized_disparity, ssi_loss
 from tokenadapt.synthetic import SandboxDepthModel, SyntheticDepthDataset
 from tokenadapt_lab.experiment import TestSet, sandbox_adapter, score
-from tokenadapt_lab.sandbox_train import gradient_matching_loss, normalized_disparity, ssi_loss
 
 __all__ = ["LadderConfig", "OracleRenders", "ROWS", "gap_closed", "make_sets", "run_row"]
 
@@ -246,7 +246,7 @@ def _oracle_train(adapter: Any, trainable: Trainable, sets: Sets, cfg: LadderCon
         with trainable.on():
             pred = adapter(images)
         loss, aligned = ssi_loss(pred, target, mask)
-        loss = loss + 0.5 * gradient_matching_loss(aligned, target, mask)
+        loss = loss + GRADIENT_WEIGHT * gradient_matching_loss(aligned, target, mask)  # fisheye_depth_loss's terms
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -19,11 +19,11 @@ from typing import Any
 import torch
 
 from tokenadapt.recipe import mean_scores, score_batch
-from tokenadapt.recipe.loss import gradient_matching_loss, normalized_disparity, ssi_loss
+from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, normalized_disparity, ssi_loss
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["SandboxTrainConfig", "gradient_matching_loss", "ssi_loss", "train_sandbox"]
+__all__ = ["SandboxTrainConfig", "train_sandbox"]
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class SandboxTrainConfig:
     lr: float = 4e-4
     weight_decay: float = 0.05
     warmup: int = 150
-    grad_weight: float = 0.5  # weight of the multi-scale gradient-matching term
+    grad_weight: float = GRADIENT_WEIGHT  # weight of the multi-scale gradient-matching term (0.5)
     log_every: int = 250
     augment: AugmentConfig | None = None  # photometric jitter + zoom (tokenadapt_lab.augment); None: flips only
     model: SandboxConfig = SandboxConfig()

@@ -20,8 +20,8 @@ import torch.nn.functional as F
 
 from tokenadapt.recipe.align import fit_scale_shift
 
-__all__ = ["LOSSES", "LossKind", "fisheye_depth_loss", "gradient_matching_loss", "masked_loss",
-           "normalized_disparity", "ssi_loss"]
+__all__ = ["GRADIENT_WEIGHT", "LOSSES", "LossKind", "fisheye_depth_loss", "gradient_matching_loss", "masked_loss",
+           "normalized_disparity", "normalized_inverse", "ssi_loss"]
 
 LossKind = Literal["log_l1", "l1"]
 LOSSES = ("log_l1", "l1")
@@ -63,7 +63,12 @@ def normalized_disparity(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
     >>> normalized_disparity(torch.tensor([[[1.0, 0.5]]]), torch.tensor([[[True, True]]])).mul(3).round().tolist()
     [[[2.0, 4.0]]]
     """
-    disp = torch.where(mask, 1.0 / depth.clamp_min(1e-3), torch.zeros_like(depth))
+    return normalized_inverse(1.0 / depth.clamp_min(1e-3), mask)
+
+
+def normalized_inverse(inverse: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """An inverse depth ``(B, H, W)`` on ``mask`` (0 elsewhere), divided per image by its masked mean."""
+    disp = torch.where(mask, inverse, torch.zeros_like(inverse))
     mean = disp.sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)
     return disp / mean.clamp_min(1e-6)[:, None, None]
 
@@ -146,7 +151,7 @@ def fisheye_depth_loss(pred: torch.Tensor, inv_raydist: torch.Tensor, valid: tor
     """
     _check_shapes(pred, inv_raydist, valid)
     if output_kind == "disparity":
-        target = normalized_disparity(1.0 / inv_raydist.clamp_min(1e-12), valid)
+        target = normalized_inverse(inv_raydist.clamp_max(1e3), valid)  # the cap of normalized_disparity
         loss, aligned = ssi_loss(pred, target, valid)
         return loss + GRADIENT_WEIGHT * gradient_matching_loss(aligned, target, valid)
     if output_kind == "depth":
