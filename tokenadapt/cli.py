@@ -104,35 +104,23 @@ def add_dataset_options(parser: argparse.ArgumentParser, purpose: str | tuple[st
     group = parser.add_argument_group("dataset readers (--dataset NAME --root DIR, the owners' layouts)")
     group.add_argument("--dataset", choices=names, default=None, help="read a dataset as its owner ships it")
     group.add_argument("--root", default=None, help="the dataset's root folder (with --dataset)")
-    owners: dict[str, tuple[Any, list[str], list[str]]] = {}
+    owners: dict[str, list[Any]] = {}  # option name -> [(reader name, its DatasetOption)], in reader order
     for name in names:
         for o in dataset_options(name):
             if o.name not in skip:
-                _, defaults, helps = owners.setdefault(o.name, (o, [], []))
-                defaults.append(f"{name}: {o.default}")
-                helps.append(f"{name}: {o.help}")
-    shared_choices = _shared_choices(names)
-    for opt_name, (o, defaults, helps) in owners.items():
+                owners.setdefault(o.name, []).append((name, o))
+    for opt_name, found in owners.items():
+        o = found[0][1]
         kwargs: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if o.type is bool else {
             "type": o.type, "metavar": opt_name.upper()}
-        if shared_choices.get(opt_name):  # readers that share a flag name but not its choices check it themselves
-            kwargs["choices"] = list(shared_choices[opt_name])
+        choices = {tuple(sorted(x.choices)) if x.choices else None for _, x in found}
+        if len(choices) == 1 and None not in choices:  # readers that differ in the choices check the value themselves
+            kwargs["choices"] = list(choices.pop())
             kwargs.pop("metavar", None)
+        text = o.help if len(found) == 1 else "; ".join(f"{n}: {x.help}" for n, x in found)
+        defaults = ", ".join(f"{n}: {x.default}" for n, x in found)
         group.add_argument("--" + opt_name.replace("_", "-"), dest=f"dataset_{opt_name}", default=None,
-                           help=f"{o.help if len(helps) == 1 else '; '.join(helps)} (default {', '.join(defaults)})",
-                           **kwargs)
-
-
-def _shared_choices(names: list[str]) -> dict[str, tuple[str, ...] | None]:
-    """Per option name, the choices every reader that has it agrees on (None: some reader takes any value)."""
-    from tokenadapt.recipe.datasets import dataset_options
-
-    out: dict[str, tuple[str, ...] | None] = {}
-    for name in names:
-        for o in dataset_options(name):
-            choices = tuple(sorted(o.choices)) if o.choices else None
-            out[o.name] = choices if out.get(o.name, choices) == choices else None
-    return out
+                           help=f"{text} (default {defaults})", **kwargs)
 
 
 def dataset_from_args(args: argparse.Namespace, **fixed: Any) -> Any:
