@@ -312,3 +312,12 @@ def test_cli_trains_on_the_kitti360_reader(tmp_path, capsys):
     assert code == 0, capsys.readouterr().err
     meta = ta.read_metadata(tmp_path / "run" / "tokens.safetensors")
     assert meta["data_kind"] == "fisheye" and meta["data_size"] == 4
+
+
+def test_a_folder_path_is_read_for_perspective_data_too(tmp_path):
+    write_dataset(tmp_path / "d", n=4, size=(28, 28))
+    result = train_tokens(tiny_depth_model(), tmp_path / "d" / "images", tmp_path / "run",
+                          _cfg(steps=1, data_kind="perspective", source_fov=70.0), progress=False)
+    meta = ta.read_metadata(result.tokens_path)
+    assert meta["data_kind"] == "perspective" and meta["data_size"] == 4
+    assert meta["data"] == str(tmp_path / "d" / "images")

@@ -9,6 +9,7 @@ checkpoint.
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
 import signal
@@ -26,6 +27,7 @@ from tokenadapt.models.base import DepthAdapter
 from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe.artifacts import main_thread, plot_losses, progress_bar, save_result
 from tokenadapt.recipe.config import TrainConfig
+from tokenadapt.recipe.data import as_image_dataset
 from tokenadapt.recipe.errors import unreadable
 from tokenadapt.recipe.files import save_json
 from tokenadapt.recipe.fisheye_data import fisheye_training_data
@@ -63,7 +65,8 @@ def train_tokens(
     Args:
         model: a `DepthAdapter` or a model `as_adapter` knows.
         data: a torch Dataset of ``(3, H, W)`` images in [0, 1] at ``config.size``, or dicts
-            with ``"image"`` (and ``"depth"`` for ``supervised``); see `as_image_dataset`.
+            with ``"image"`` (and ``"depth"`` for ``supervised``), or a folder of images; see
+            `as_image_dataset`.
             With ``data_kind="fisheye"``: an evaluation folder path or dataset (items with
             ``"image"`` and ``"depth"``, and a ``meta`` saying what the depth is), wrapped in a
             `FisheyeDepthSet` at ``config.size`` (or such a set).
@@ -92,6 +95,8 @@ def train_tokens(
     out = Path(out_dir)
     if cfg.data_kind == "fisheye":
         data = fisheye_training_data(data, cfg.size)
+    elif isinstance(data, (str, os.PathLike)):  # the signature takes a folder for either kind of data
+        data = as_image_dataset(data, cfg.size)
     _check_start(adapter, data, cfg, out, resume)  # validate, then act: nothing created or attached yet
     created = _first_missing(out)
     before = _attach_state(adapter.model)
