@@ -103,17 +103,46 @@ def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> d
     return {"image": torch.stack(images), "raydist": torch.stack(raydists)}
 
 
+def recorded_training_set(weights: str):
+    """The training set (a ``SyntheticDepthDataset``) recorded in a sandbox weights file's recipe."""
+    from safetensors import safe_open
+
+    from tokenadapt_lab.sandbox_train import training_set
+
+    with safe_open(str(weights), framework="pt") as fh:
+        recipe = json.loads((fh.metadata() or {}).get("extra", "{}")).get("recipe")
+    if not recipe:
+        raise SystemExit(f"{weights} records no training recipe; --training-set needs a file written by "
+                         "scripts/train_sandbox.py")
+    return training_set(recipe)
+
+
+def training_renders(data, family: str, n: int) -> dict[str, torch.Tensor]:
+    """The first ``n`` renders of ``family`` in training set ``data`` (``recorded_training_set``), each
+    through the camera it was trained with."""
+    if family not in data.families:
+        raise SystemExit(f"--training-set: {family!r} is not one of the training families {list(data.families)}")
+    index = [i for i in range(len(data)) if data.family_of(i) == family][:n]
+    items = [data[i] for i in index]
+    return {"image": torch.stack([(it["image"] * 255).round().to(torch.uint8) for it in items]),
+            "raydist": torch.stack([it["raydist"] for it in items])}
+
+
 def score_family(model, family: str, camera, n: int, seed: int, max_depth: float, jitter: float = 0.0,
-                 block: int = 16) -> dict:
+                 block: int = 16, renders: dict[str, torch.Tensor] | None = None) -> dict:
     """Model, both priors and reference (c) (``pooled_truth`` in ``block``-pixel blocks) on ``n`` renders of
-    ``family`` through ``camera`` (``jitter``: see ``jittered_renders``; 0 renders the family as it is)."""
+    ``family`` through ``camera`` (``jitter``: see ``jittered_renders``; 0 renders the family as it is), or on
+    ``renders`` (``image`` uint8, ``raydist``) when given."""
     from tokenadapt.synthetic import SyntheticDepthDataset
 
-    if jitter > 0:
+    if renders is not None:
+        data = renders
+    elif jitter > 0:
         data = jittered_renders(family, camera, n, seed, jitter)
     else:
         data = SyntheticDepthDataset(family, camera, n, seed=seed).stack()
     images, raydist = data["image"].float() / 255, data["raydist"]
+    n = images.shape[0]
     mask = (raydist > 1e-3) & (raydist <= max_depth)  # every pixel that hits a surface in range
     with torch.no_grad():  # inference only: no autograd graph (less memory, no grad-to-scalar warnings)
         pred = torch.cat([model(images[i : i + 32]) for i in range(0, n, 32)])
@@ -197,6 +226,10 @@ def main() -> None:
     parser.add_argument("--block", type=int, default=16,
                         help="reference (c): the truth averaged in blocks of this many pixels, i.e. what a model that "
                              "knows depth only at that coarse scale scores (default %(default)s)")
+    parser.add_argument("--training-set", action="store_true",
+                        help="score on the model's own training renders instead (the first --n of each family, through "
+                             "the cameras it trained with; --weights must record its recipe): whether it fits its "
+                             "data at all, the other half of a held-out result")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument("--figure", default=None,
@@ -217,7 +250,24 @@ def main() -> None:
         raise SystemExit(f"--texture-jitter {args.texture_jitter}; expected a value in [0, 3] (log of the largest factor)")
     if not 1 <= args.block <= args.size:
         raise SystemExit(f"--block {args.block}; expected a block side in pixels between 1 and --size {args.size}")
+    if args.training_set and (args.weights is None or args.fisheye or args.texture_jitter):
+        raise SystemExit("--training-set scores the renders a model trained on: pass --weights (a file written by "
+                         "scripts/train_sandbox.py) and no --fisheye or --texture-jitter")
     model = load_sandbox_model(args.weights)
+    if args.training_set:
+        data = recorded_training_set(args.weights)
+        untrained = [f for f in args.families or () if f not in data.families]
+        if untrained:
+            raise SystemExit(f"--training-set --families {untrained}: not trained on; {args.weights} trained on "
+                             f"{list(data.families)}")
+        results = {"training set": {f: score_family(model, f, None, args.n, args.seed, args.max_depth, block=args.block,
+                                                    renders=training_renders(data, f, args.n))
+                                    for f in (args.families or data.families)}}
+        _print_table(f"{args.weights}, its own training renders", results["training set"])
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"args": vars(args), "results": results}, fh, indent=1)
+        return
     lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
     lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
     print(f"model {args.weights or 'shipped sandbox'}, {args.n} images per family and lens, {args.size}x{args.size}, "

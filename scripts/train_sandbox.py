@@ -42,9 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--patch-size", type=int, default=None,
                         help="ViT patch side in pixels (default: the shipped model's 8, an 8x8 token grid at 64 px)")
     parser.add_argument("--features", type=int, default=None, help="DPT decoder width (default: the shipped model's)")
-    parser.add_argument("--stem", choices=("patch", "conv"), default=None,
-                        help="patch projection (ViT, the shipped model's) or a convolutional stem that also feeds the "
-                             "decoder's finest stage (DPT-Hybrid-like)")
+    parser.add_argument("--stem", choices=("patch", "conv", "hybrid"), default=None,
+                        help="patch projection (ViT, the shipped model's), a convolutional stem that also feeds the "
+                             "decoder's finest stage, or 'hybrid': a convolutional encoder at strides 1, 2, 4 whose maps "
+                             "feed the decoder stages of those strides (DPT-Hybrid with U-Net skips; patch size 8)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -56,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.patch_size is not None and (args.patch_size < 1 or defaults.model.img_size % args.patch_size):
         parser.error(f"--patch-size {args.patch_size}; expected a divisor of the {defaults.model.img_size}-pixel "
                      "training images (e.g. 4 or 8)")
+    if args.stem == "hybrid" and (args.patch_size or defaults.model.patch_size) != 8:
+        parser.error(f"--stem hybrid with --patch-size {args.patch_size}; its encoder has stages at strides 1, 2 and 4 "
+                     "before stride-8 tokens, so use --patch-size 8 (the default)")
     for name in ("steps", "train_images", "batch_size", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")

@@ -23,7 +23,7 @@ from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, norm
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["SandboxTrainConfig", "train_sandbox"]
+__all__ = ["SandboxTrainConfig", "train_sandbox", "training_set"]
 
 
 @dataclass(frozen=True)
@@ -50,11 +50,29 @@ class SandboxTrainConfig:
         return dataclasses.asdict(self)
 
 
-def _render_set(cfg: SandboxTrainConfig, n: int, seed: int, progress: bool) -> dict[str, torch.Tensor]:
+TRAIN_SEED, VAL_SEED = 1000, 2000  # dataset seeds of the training and validation renders, plus the recipe's seed
+
+
+def training_set(recipe: SandboxTrainConfig | dict[str, Any], split: str = "train"):
+    """The ``SyntheticDepthDataset`` a recipe trains (``split="train"``) or validates (``"val"``) on.
+
+    ``recipe`` is a config or its ``to_dict()`` (the ``recipe`` a weights file records), so a trained model's
+    own training renders can be re-rendered item by item without rendering the whole set.
+    """
     from tokenadapt.synthetic.dataset import SyntheticDepthDataset, random_pinhole
 
-    camera = random_pinhole(cfg.image_size, cfg.image_size, cfg.pinhole_fov_range)
-    return SyntheticDepthDataset("mixed", camera, n, seed=seed, families=cfg.families).stack(progress=progress)
+    r = recipe.to_dict() if isinstance(recipe, SandboxTrainConfig) else recipe
+    if split not in ("train", "val"):
+        raise ValueError(f"split={split!r}; expected 'train' or 'val'")
+    size = r["image_size"]
+    camera = random_pinhole(size, size, tuple(r["pinhole_fov_range"]))
+    n, base = (r["train_images"], TRAIN_SEED) if split == "train" else (r["val_images"], VAL_SEED)
+    families = tuple(r["families"]) if r["families"] else None
+    return SyntheticDepthDataset("mixed", camera, n, seed=base + r["seed"], families=families)
+
+
+def _render_set(cfg: SandboxTrainConfig, split: str, progress: bool) -> dict[str, torch.Tensor]:
+    return training_set(cfg, split).stack(progress=progress)
 
 
 def train_sandbox(
@@ -83,8 +101,8 @@ def train_sandbox(
     cfg = cfg if cfg is not None else SandboxTrainConfig()
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    train = _render_set(cfg, cfg.train_images, seed=1000 + cfg.seed, progress=progress)
-    val = _render_set(cfg, cfg.val_images, seed=2000 + cfg.seed, progress=False)
+    train = _render_set(cfg, "train", progress=progress)
+    val = _render_set(cfg, "val", progress=False)
     log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
         f"in {time.time() - t0:.0f} s")
 

@@ -64,3 +64,38 @@ def test_main_refuses_a_bad_block(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--size", "32", "--block", "40"])
     with pytest.raises(SystemExit, match="--block 40"):
         zero_shot.main()
+
+
+def test_training_set_scores_the_renders_the_model_trained_on(tmp_path, monkeypatch, load_script):
+    from tokenadapt_lab.sandbox_train import training_set
+
+    weights = tmp_path / "w.safetensors"
+    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "8", "--embed-dim", "32", "--depth", "2",
+                                              "--heads", "2", "--features", "8", "--families", "room", "street",
+                                              "--out", str(weights)]) == 0
+    data = zero_shot.recorded_training_set(str(weights))
+    renders = zero_shot.training_renders(data, "street", 3)
+    street = [training_set(_recipe_of(weights))[i] for i in (1, 3, 5)]  # odd items are streets
+    assert torch.equal(renders["raydist"], torch.stack([item["raydist"] for item in street]))
+    out = tmp_path / "fit.json"
+    argv = ["zero_shot.py", "--weights", str(weights), "--training-set", "--n", "3", "--json", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    zero_shot.main()
+    rows = json.loads(out.read_text())["results"]["training set"]
+    assert set(rows) == {"room", "street"} and rows["street"]["model"]["images"] == 3
+    for bad, message in [(["--families", "terrain"], "not trained on"), (["--fisheye", "160"], "no --fisheye")]:
+        monkeypatch.setattr(sys, "argv", [*argv, *bad])
+        with pytest.raises(SystemExit, match=message):
+            zero_shot.main()
+    save_sandbox_model(SandboxDepthModel(SandboxConfig(embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1),
+                                                       features=8)), tmp_path / "bare.safetensors")
+    monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--weights", str(tmp_path / "bare.safetensors"), "--training-set"])
+    with pytest.raises(SystemExit, match="records no training recipe"):
+        zero_shot.main()
+
+
+def _recipe_of(weights):
+    from safetensors import safe_open
+
+    with safe_open(str(weights), "pt") as fh:
+        return json.loads(fh.metadata()["extra"])["recipe"]

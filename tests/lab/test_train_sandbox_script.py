@@ -25,9 +25,32 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--steps", "0"], "--steps 0; expected a positive integer"),
     (["--train-images", "-3"], "--train-images -3"),
     (["--device", "nonsense"], "--device nonsense"),
+    (["--stem", "hybrid", "--patch-size", "4"], "--stem hybrid with --patch-size 4"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
         load_script("train_sandbox").main([*argv, "--out", str(tmp_path / "s.safetensors")])
     assert info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "s.safetensors").exists()
+
+
+def test_hybrid_stem_is_recorded_and_its_training_set_re_renders_item_by_item(tmp_path, load_script):
+    import torch
+
+    from tokenadapt_lab.sandbox_train import training_set
+
+    out = tmp_path / "h.safetensors"
+    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
+                                              "--heads", "2", "--features", "8", "--stem", "hybrid", "--families",
+                                              "room", "clutter", "--out", str(out)]) == 0
+    with safe_open(str(out), "pt") as fh:
+        meta = fh.metadata()
+    assert json.loads(meta["config"])["stem"] == "hybrid"
+    recipe = json.loads(meta["extra"])["recipe"]
+    train, val = training_set(recipe), training_set(recipe, "val")
+    assert len(train) == 6 and len(val) == recipe["val_images"] and train.families == ("room", "clutter")
+    again = training_set(recipe)[3]
+    assert train.family_of(3) == "clutter" and torch.equal(train[3]["image"], again["image"])  # deterministic by item
+    assert not torch.equal(train[0]["image"], val[0]["image"])  # validation renders are other scenes
+    with pytest.raises(ValueError, match="split='test'"):
+        training_set(recipe, "test")

@@ -93,6 +93,9 @@ def test_tokens_attach_through_the_sandbox_backend(tmp_path):
 
 CONV = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16, stem="conv")
 
+HYBRID = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16, stem="hybrid",
+                       stem_widths=(8, 12, 16))
+
 
 @pytest.mark.parametrize("patch", [4, 8, 16])
 def test_conv_stem_shapes_and_its_decoder_skip(patch):
@@ -107,10 +110,11 @@ def test_conv_stem_shapes_and_its_decoder_skip(patch):
         assert not torch.equal(model(x), out)  # the stride-2 stem map reaches the decoder
 
 
-def test_conv_stem_tokens_off_bit_exact_and_round_trip(tmp_path):
+@pytest.mark.parametrize("config", [CONV, HYBRID], ids=["conv", "hybrid"])
+def test_conv_and_hybrid_stems_tokens_off_bit_exact_and_round_trip(tmp_path, config):
     import tokenadapt as ta
 
-    model = SandboxDepthModel(CONV).eval()
+    model = SandboxDepthModel(config).eval()
     x = torch.rand(2, 3, 32, 32)
     with torch.no_grad():
         base = model(x)
@@ -121,8 +125,8 @@ def test_conv_stem_tokens_off_bit_exact_and_round_trip(tmp_path):
             off = model(x)
     assert torch.equal(off, base) and not torch.equal(on, base)
     tokens.remove()
-    loaded = load_sandbox_model(save_sandbox_model(model, tmp_path / "conv.safetensors"))
-    assert loaded.config == CONV
+    loaded = load_sandbox_model(save_sandbox_model(model, tmp_path / "stem.safetensors"))
+    assert loaded.config == config
     with torch.no_grad():
         torch.testing.assert_close(loaded(x), base, atol=2e-2, rtol=2e-2)  # stored as float16
 
@@ -133,3 +137,27 @@ def test_conv_stem_bad_options_raise():
     with pytest.raises(ValueError, match="power of two"):
         SandboxDepthModel(SandboxConfig(img_size=48, patch_size=6, stem="conv"))
     assert SandboxConfig.from_dict({"depth": 8}).stem == "patch"  # files written before the option load as before
+
+
+
+def test_hybrid_stem_shapes_and_every_skip_reaches_the_output():
+    model = SandboxDepthModel(HYBRID).eval()
+    x = torch.rand(2, 3, 40, 56)
+    with torch.no_grad():
+        out = model(x)
+        assert out.shape == (2, 40, 56) and bool((out >= 0).all()) and bool(torch.isfinite(out).all())
+        for k, skip in enumerate(model.hybrid_skips):  # strides 4, 2, 1: each one changes the prediction
+            saved = skip.weight.clone(), skip.bias.clone()
+            nn.init.zeros_(skip.weight)
+            nn.init.zeros_(skip.bias)
+            assert not torch.equal(model(x), out), f"skip {k} does not reach the output"
+            skip.weight.copy_(saved[0])
+            skip.bias.copy_(saved[1])
+        assert torch.equal(model(x), out)
+
+
+@pytest.mark.parametrize("options, match", [({"patch_size": 4}, "patch_size=8"), ({"stem_widths": (8, 16)}, "three"),
+                                            ({"stem_widths": (8, 0, 16)}, "positive")])
+def test_hybrid_stem_bad_options_raise(options, match):
+    with pytest.raises(ValueError, match=match):
+        SandboxDepthModel(SandboxConfig(**{**HYBRID.to_dict(), **options}))

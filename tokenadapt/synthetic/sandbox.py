@@ -46,14 +46,18 @@ class SandboxConfig:
     # "patch": one p x p convolution (ViT). "conv": log2(p) stacked 3x3 stride-2 convolutions (Xiao et al.
     # 2021, "Early convolutions help transformers see better"), whose stride-2 map also feeds the decoder's
     # finest stage, as DPT-Hybrid's ResNet stem does; a frozen encoder under tokens either way.
+    # "hybrid": a convolutional encoder (two 3x3 conv + GroupNorm + ReLU per stage at strides 1, 2, 4, then
+    # stride-2 convolutions down to p) whose stride-1, -2 and -4 maps feed the decoder stages of those
+    # strides (DPT-Hybrid's ResNet stages, with U-Net skips down to full resolution); p must be 8.
     stem: str = "patch"
+    stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2 and -4 stages' widths
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SandboxConfig:
-        return strict_from_dict(cls, data, what="SandboxConfig options", tuples=("taps",))
+        return strict_from_dict(cls, data, what="SandboxConfig options", tuples=("taps", "stem_widths"))
 
 
 class _ResidualConv(nn.Module):
@@ -107,6 +111,38 @@ class _ConvStem(nn.Module):
         return self.proj(x), fine
 
 
+def _conv_gn(cin: int, cout: int, stride: int = 1, **kw: Any) -> nn.Sequential:
+    """3x3 convolution, GroupNorm (8 groups, or fewer for narrow maps), ReLU."""
+    groups = max(g for g in (8, 4, 2, 1) if cout % g == 0)
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1, **kw), nn.GroupNorm(groups, cout, **kw),
+                         nn.ReLU())
+
+
+class _HybridStem(nn.Module):
+    """Convolutional encoder: stages at strides 1, 2, 4 (two ``_conv_gn`` each, the first strided), a stride-2
+    ``_conv_gn`` to stride 8, then 1x1 to ``c``.
+
+    Returns the patch map ``(B, c, H / 8, W / 8)`` and the stride-1, -2 and -4 maps for the decoder.
+    """
+
+    def __init__(self, c: int, widths: tuple[int, ...], **kw: Any) -> None:
+        super().__init__()
+        stages, ch = [], 3
+        for i, w in enumerate(widths):
+            stages.append(nn.Sequential(_conv_gn(ch, w, 1 if i == 0 else 2, **kw), _conv_gn(w, w, **kw)))
+            ch = w
+        self.stages = nn.ModuleList(stages)
+        self.down = _conv_gn(ch, 2 * ch, 2, **kw)
+        self.proj = nn.Conv2d(2 * ch, c, 1, **kw)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        skips = []
+        for stage in self.stages:
+            x = stage(x)
+            skips.append(x)
+        return self.proj(self.down(x)), skips
+
+
 class SandboxDepthModel(nn.Module):
     """ViT encoder (patch ``p``) + DPT decoder; taps reassembled at strides ``p/2, p, 2p, 4p``.
 
@@ -130,8 +166,13 @@ class SandboxDepthModel(nn.Module):
             raise ValueError(f"taps={cfg.taps} must be 4 block indices in [0, {cfg.depth}) for a {cfg.depth}-block model")
         if cfg.img_size % cfg.patch_size:
             raise ValueError(f"img_size={cfg.img_size} is not a multiple of patch_size={cfg.patch_size}")
-        if cfg.stem not in ("patch", "conv"):
-            raise ValueError(f"stem={cfg.stem!r}; use 'patch' (a ViT's patch projection) or 'conv' (a convolutional stem)")
+        if cfg.stem not in ("patch", "conv", "hybrid"):
+            raise ValueError(f"stem={cfg.stem!r}; use 'patch' (a ViT's patch projection), 'conv' (a convolutional "
+                             "stem) or 'hybrid' (a convolutional encoder with skips to the decoder)")
+        if cfg.stem == "hybrid" and (cfg.patch_size != 8 or len(cfg.stem_widths) != 3 or min(cfg.stem_widths) < 1):
+            raise ValueError(f"stem='hybrid' with patch_size={cfg.patch_size} and stem_widths={cfg.stem_widths}: its "
+                             "encoder has stages at strides 1, 2 and 4 before the stride-8 tokens, so use patch_size=8 "
+                             "and three positive widths (e.g. (24, 48, 96))")
         if cfg.stem == "conv" and (cfg.patch_size < 2 or cfg.patch_size & (cfg.patch_size - 1)):
             raise ValueError(f"patch_size={cfg.patch_size} with stem='conv': the stem halves the image log2(p) times, "
                              "so p must be a power of two >= 2 (e.g. 8)")
@@ -142,9 +183,15 @@ class SandboxDepthModel(nn.Module):
         grid = cfg.img_size // cfg.patch_size
         if cfg.stem == "patch":
             self.patch_embed = nn.Conv2d(3, c, cfg.patch_size, stride=cfg.patch_size, **kw)
-        else:
+        elif cfg.stem == "conv":
             self.patch_embed = _ConvStem(c, cfg.patch_size, **kw)
             self.stem_skip = nn.Conv2d(self.patch_embed.skip_channels, f, 3, padding=1, **kw)
+        else:
+            self.patch_embed = _HybridStem(c, cfg.stem_widths, **kw)
+            w1, w2, w4 = cfg.stem_widths
+            # stride 4 joins the finest tap, stride 2 the fused map, stride 1 the head's full-resolution stage
+            self.hybrid_skips = nn.ModuleList([nn.Conv2d(w4, f, 3, padding=1, **kw), nn.Conv2d(w2, f, 3, padding=1, **kw),
+                                               nn.Conv2d(w1, 32, 3, padding=1, **kw)])
         self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, c, **kw) * 0.02)
         self.blocks = nn.ModuleList(
             [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
@@ -184,10 +231,10 @@ class SandboxDepthModel(nn.Module):
         pos = F.interpolate(pos, size=(gh, gw), mode="bicubic", align_corners=False)
         return pos.permute(0, 2, 3, 1).reshape(1, gh * gw, -1)
 
-    def _embed(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        if self.config.stem == "conv":
-            return self.patch_embed(images)
-        return self.patch_embed(images), None
+    def _embed(self, images: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        if self.config.stem == "patch":
+            return self.patch_embed(images), None
+        return self.patch_embed(images)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """Relative disparity ``(B, H, W)`` (non-negative) of images ``(B, 3, H, W)`` in [0, 1]."""
@@ -198,7 +245,7 @@ class SandboxDepthModel(nn.Module):
         if h % p or w % p:
             raise ValueError(f"image size {h}x{w} is not a multiple of patch_size={p}; crop or resize it")
         gh, gw = h // p, w // p
-        x, fine = self._embed((images - self.mean) / self.std)  # (B, C, gh, gw), stride-2 stem map or None
+        x, fine = self._embed((images - self.mean) / self.std)  # (B, C, gh, gw); stem maps (conv, hybrid) or None
         x = x.flatten(2).transpose(1, 2) + self._pos_embed(gh, gw)  # (B, N, C)
         n = x.shape[1]
         taps = []
@@ -211,18 +258,30 @@ class SandboxDepthModel(nn.Module):
         for k, (tok, norm) in enumerate(zip(taps, self.tap_norms)):
             spatial = norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)  # (B, C, gh, gw)
             maps.append(self.project[k](self.reassemble[k](spatial)))
+        hybrid = self.config.stem == "hybrid"
+        if hybrid:
+            maps[0] = maps[0] + _resized(self.hybrid_skips[0](fine[2]), maps[0])
         sizes = [m.shape[-2:] for m in maps] + [(2 * maps[0].shape[-2], 2 * maps[0].shape[-1])]
         y = self.fusion[3](maps[3], None, sizes[2])
         for k in (2, 1, 0):
             y = self.fusion[k](y, maps[k], sizes[k - 1] if k > 0 else sizes[4])
-        if fine is not None:
-            skip = self.stem_skip(fine)
-            if skip.shape[-2:] != y.shape[-2:]:
-                skip = F.interpolate(skip, size=y.shape[-2:], mode="bilinear", align_corners=False)
-            y = y + skip
-        y = self.head(y)  # (B, 1, 4 * stride-2 size)
+        if hybrid:
+            y = y + _resized(self.hybrid_skips[1](fine[1]), y)
+            y = self.head[:3](y)  # (B, 32, stride 1)
+            y = self.head[3:](y + _resized(self.hybrid_skips[2](fine[0]), y))
+        else:
+            if fine is not None:
+                y = y + _resized(self.stem_skip(fine), y)
+            y = self.head(y)  # (B, 1, 4 * stride-2 size)
         y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
         return F.softplus(y[:, 0])
+
+
+def _resized(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``x`` bilinearly resized to ``like``'s spatial size (unchanged when it already matches)."""
+    if x.shape[-2:] == like.shape[-2:]:
+        return x
+    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
 
 
 def default_weights_path() -> Path:
