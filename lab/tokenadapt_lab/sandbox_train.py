@@ -23,7 +23,7 @@ from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, norm
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["SandboxTrainConfig", "train_sandbox", "training_set"]
+__all__ = ["SandboxTrainConfig", "fit", "train_sandbox", "training_set"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,24 @@ def train_sandbox(
         f"in {time.time() - t0:.0f} s")
 
     model = SandboxDepthModel(cfg.model).to(device)
+    running = fit(model, train, val, cfg, log, device)
+    model.eval()
+    scores = evaluate(model, val)
+    model = model.cpu()
+    summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
+               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "device": str(device), "recipe": cfg.to_dict()}
+    path = save_sandbox_model(model, out if out is not None else default_weights_path(), extra=summary)
+    log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return model, summary
+
+
+def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], cfg: SandboxTrainConfig,
+        log: Callable[[str], None] = print, device: str | torch.device = "cpu") -> float:
+    """The recipe's optimisation of ``model`` (any module mapping images to relative disparity, already on
+    ``device``) on stacked renders ``train``, scored on ``val`` every ``cfg.log_every`` steps; the running loss.
+
+    ``train_sandbox`` calls it on a ``SandboxDepthModel``; ``benchmarks/conv_probe.py`` on a convolutional probe.
+    """
     log(f"model: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos_embed" not in n]
     rest = [p for n, p in model.named_parameters() if p.ndim < 2 or "pos_embed" in n]
@@ -148,14 +166,7 @@ def train_sandbox(
             model.train()
             log(f"step {step + 1}/{cfg.steps} loss {running:.4f} val AbsRel {scores['abs_rel']:.3f} "
                 f"d1 {scores['delta1']:.3f} ({time.time() - t_train:.0f} s)")
-    model.eval()
-    scores = evaluate(model, val)
-    model = model.cpu()
-    summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
-               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "device": str(device), "recipe": cfg.to_dict()}
-    path = save_sandbox_model(model, out if out is not None else default_weights_path(), extra=summary)
-    log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
-    return model, summary
+    return running
 
 
 @torch.no_grad()
