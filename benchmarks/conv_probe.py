@@ -21,12 +21,13 @@ import sys
 import time
 
 import torch
-from zero_shot import CREDIBLE, score_family, training_renders
+from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, score_family, training_renders
 
 
 def main(argv: list[str] | None = None) -> int:
     from tokenadapt.synthetic import families_except
     from tokenadapt.synthetic.scenes import FAMILIES
+    from tokenadapt_lab.probes import ConvUNetProbe
     from tokenadapt_lab.sandbox_train import SandboxTrainConfig
 
     defaults = SandboxTrainConfig()
@@ -48,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("steps", "train_images", "n"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
-    if len(args.widths) < 2 or any(w < 8 or w % 8 for w in args.widths):
-        parser.error(f"--widths {args.widths}; expected two or more levels, each a positive multiple of 8")
+    try:
+        ConvUNetProbe(tuple(args.widths))  # its own check of the widths, before anything is rendered
+    except ValueError as err:
+        parser.error(f"--widths {args.widths}: {err}")
     torch.set_num_threads(args.threads)
     print(run(args, defaults, families_except(args.hold_out)))
     return 0
@@ -71,13 +74,13 @@ def run(args: argparse.Namespace, defaults, families: tuple[str, ...]) -> str:
     fit(model, train, val, cfg, log=lambda msg: print(msg, flush=True))
     model.eval()
     seconds = time.time() - t0
-    camera = Pinhole.from_fov(70.0, 64, 64)
+    camera = Pinhole.from_fov(TEST_FOV, cfg.image_size, cfg.image_size)
     rows: dict[str, dict] = {}
     for family in FAMILIES:
         rows[family] = {"held_out": family not in families,
-                        "zero_shot": score_family(model, family, camera, args.n, 777, 80.0)}
+                        "zero_shot": score_family(model, family, camera, args.n, TEST_SEED, MAX_DEPTH)}
         if family in families:
-            rows[family]["training set"] = score_family(model, family, None, args.n, 777, 80.0,
+            rows[family]["training set"] = score_family(model, family, None, args.n, TEST_SEED, MAX_DEPTH,
                                                         renders=training_renders(train_set, family, args.n))
     if args.json:
         with open(args.json, "w") as fh:
@@ -95,7 +98,7 @@ def table(rows: dict[str, dict], seconds: float) -> str:
         return f"{m:.3f}: {m / r['ramp']['abs_rel']:.2f} / {m / r['mean map']['abs_rel']:.2f}"
 
     lines = [f"conv probe, trained in {seconds:.0f} s; AbsRel: model / (a), model / (b) (credible <= {CREDIBLE})", "",
-             "| family | held out | pinhole 70°, unseen scenes | its own training renders |", "|---|---|---|---|"]
+             f"| family | held out | pinhole {TEST_FOV:g}°, unseen scenes | its own training renders |", "|---|---|---|---|"]
     for family, r in rows.items():
         lines.append(f"| {family} | {'yes' if r['held_out'] else 'no'} | {ratios(r['zero_shot'])} | "
                      f"{ratios(r.get('training set'))} |")

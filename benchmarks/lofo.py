@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import IO
 
 import torch
-from zero_shot import CREDIBLE, score_family
+from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, score_family
 
 REPO = Path(__file__).resolve().parents[1]
 TRAINER = REPO / "scripts" / "train_sandbox.py"
@@ -123,10 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="trainings at a time, one thread each (default 1)")
     parser.add_argument("--reference", type=Path, default=None, help="a model trained on every family, scored too")
     parser.add_argument("--n", type=int, default=128, help="test renders per family and lens (default %(default)s)")
-    parser.add_argument("--fov", type=float, default=70.0, help="pinhole horizontal FOV (default %(default)s)")
+    parser.add_argument("--fov", type=float, default=TEST_FOV, help="pinhole horizontal FOV (default %(default)s)")
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
-    parser.add_argument("--seed", type=int, default=777, help="test-set seed (default %(default)s, as zero_shot.py)")
-    parser.add_argument("--max-depth", type=float, default=80.0)
+    parser.add_argument("--seed", type=int, default=TEST_SEED, help="test-set seed (default %(default)s, as zero_shot.py)")
+    parser.add_argument("--max-depth", type=float, default=MAX_DEPTH)
     args = parser.parse_args(own)
 
     from tokenadapt.synthetic.scenes import FAMILIES

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 CREDIBLE = 0.8  # model / prior AbsRel ratio at or below which a model is clearly better than the prior
+TEST_SEED, TEST_FOV, MAX_DEPTH = 777, 70.0, 80.0  # the zero-shot test sets: dataset seed, pinhole FOV, ray-distance cap
 
 
 def fit_least_squares(basis: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -119,13 +120,10 @@ def recorded_training_set(weights: str):
 
 def training_renders(data, family: str, n: int) -> dict[str, torch.Tensor]:
     """The first ``n`` renders of ``family`` in training set ``data`` (``recorded_training_set``), each
-    through the camera it was trained with."""
+    through the camera it was trained with (``SyntheticDepthDataset.stack`` output)."""
     if family not in data.families:
         raise SystemExit(f"--training-set: {family!r} is not one of the training families {list(data.families)}")
-    index = [i for i in range(len(data)) if data.family_of(i) == family][:n]
-    items = [data[i] for i in index]
-    return {"image": torch.stack([(it["image"] * 255).round().to(torch.uint8) for it in items]),
-            "raydist": torch.stack([it["raydist"] for it in items])}
+    return data.stack(indices=[i for i in range(len(data)) if data.family_of(i) == family][:n])
 
 
 def score_family(model, family: str, camera, n: int, seed: int, max_depth: float, jitter: float = 0.0,
@@ -210,16 +208,37 @@ def _print_table(lens: str, rows: dict[str, dict]) -> None:
               f"{c['abs_rel']:.3f} ({c['abs_rel'] / a['abs_rel']:.2f}) |", flush=True)
 
 
+def score_lenses(model, families: list[str], args: argparse.Namespace) -> dict[str, dict]:
+    """``main``'s scoring on the pinhole and ``--fisheye`` lenses (tables printed, ``--figure`` written)."""
+    from tokenadapt.fisheye import KannalaBrandt, Pinhole
+
+    lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
+    lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
+    print(f"model {args.weights or 'shipped sandbox'}, {args.n} images per family and lens, {args.size}x{args.size}, "
+          f"seed {args.seed}, cap {args.max_depth:g} m, texture jitter {args.texture_jitter:g}, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
+    results, t0 = {}, time.time()
+    for lens, camera in lenses.items():
+        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter,
+                                       args.block)
+                          for f in families}
+        _print_table(lens, results[lens])
+    if args.figure:
+        pinhole = lenses[f"pinhole {args.fov:g}°"]
+        save_figure(args.figure, [figure_rows(model, f, pinhole, args.seed, args.max_depth) for f in families])
+    print(f"\n{time.time() - t0:.0f} s")
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=None, help="sandbox weights (default: the shipped model)")
     parser.add_argument("--families", nargs="+", default=None, help="scene families (default: all registered)")
     parser.add_argument("--n", type=int, default=64, help="images per family and lens (default %(default)s)")
     parser.add_argument("--size", type=int, default=64, help="image side in pixels (default %(default)s)")
-    parser.add_argument("--fov", type=float, default=70.0, help="pinhole horizontal FOV in degrees (default %(default)s)")
+    parser.add_argument("--fov", type=float, default=TEST_FOV, help="pinhole horizontal FOV in degrees (default %(default)s)")
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
-    parser.add_argument("--seed", type=int, default=777, help="dataset seed; training sets use others (default %(default)s)")
-    parser.add_argument("--max-depth", type=float, default=80.0, help="ray-distance cap in metres (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=TEST_SEED, help="dataset seed; training sets use others (default %(default)s)")
+    parser.add_argument("--max-depth", type=float, default=MAX_DEPTH, help="ray-distance cap in metres (default %(default)s)")
     parser.add_argument("--texture-jitter", type=float, default=0.0, metavar="J",
                         help="multiply each surface's texture world size by exp(U(-J, J)): tests whether the model "
                              "reads distance off known texture sizes (default 0: as rendered)")
@@ -238,7 +257,6 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    from tokenadapt.fisheye import KannalaBrandt, Pinhole
     from tokenadapt.synthetic import load_sandbox_model
     from tokenadapt.synthetic.scenes import FAMILIES
 
@@ -264,24 +282,8 @@ def main() -> None:
                                                     renders=training_renders(data, f, args.n))
                                     for f in (args.families or data.families)}}
         _print_table(f"{args.weights}, its own training renders", results["training set"])
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump({"args": vars(args), "results": results}, fh, indent=1)
-        return
-    lenses = {f"pinhole {args.fov:g}°": Pinhole.from_fov(args.fov, args.size, args.size)}
-    lenses.update({f"KB equidistant {f:g}°": KannalaBrandt.equidistant(f, args.size, args.size) for f in args.fisheye})
-    print(f"model {args.weights or 'shipped sandbox'}, {args.n} images per family and lens, {args.size}x{args.size}, "
-          f"seed {args.seed}, cap {args.max_depth:g} m, texture jitter {args.texture_jitter:g}, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}")
-    results, t0 = {}, time.time()
-    for lens, camera in lenses.items():
-        results[lens] = {f: score_family(model, f, camera, args.n, args.seed, args.max_depth, args.texture_jitter,
-                                       args.block)
-                          for f in families}
-        _print_table(lens, results[lens])
-    if args.figure:
-        pinhole = lenses[f"pinhole {args.fov:g}°"]
-        save_figure(args.figure, [figure_rows(model, f, pinhole, args.seed, args.max_depth) for f in families])
-    print(f"\n{time.time() - t0:.0f} s")
+    else:
+        results = score_lenses(model, families, args)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"args": vars(args), "results": results}, fh, indent=1)

@@ -71,10 +71,6 @@ def training_set(recipe: SandboxTrainConfig | dict[str, Any], split: str = "trai
     return SyntheticDepthDataset("mixed", camera, n, seed=base + r["seed"], families=families)
 
 
-def _render_set(cfg: SandboxTrainConfig, split: str, progress: bool) -> dict[str, torch.Tensor]:
-    return training_set(cfg, split).stack(progress=progress)
-
-
 def train_sandbox(
     cfg: SandboxTrainConfig | None = None,
     log: Callable[[str], None] = print,
@@ -101,8 +97,8 @@ def train_sandbox(
     cfg = cfg if cfg is not None else SandboxTrainConfig()
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    train = _render_set(cfg, "train", progress=progress)
-    val = _render_set(cfg, "val", progress=False)
+    train = training_set(cfg).stack(progress=progress)
+    val = training_set(cfg, "val").stack()
     log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
         f"in {time.time() - t0:.0f} s")
 

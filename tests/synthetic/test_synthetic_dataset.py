@@ -76,3 +76,12 @@ def test_mixed_default_is_rooms_then_streets_and_bad_families_raise():
         SyntheticDepthDataset("forest", random_pinhole(16, 16), n=4)
     with pytest.raises(ValueError, match="not scene families"):
         families_except("forest")
+
+
+def test_stack_of_chosen_indices_equals_those_rows_of_the_whole_stack():
+    from tokenadapt.fisheye import Pinhole
+
+    data = SyntheticDepthDataset("mixed", Pinhole.from_fov(70, 16, 16), 5, seed=3, families=("room", "clutter"))
+    whole, some = data.stack(), data.stack(indices=[4, 1])
+    for key in ("image", "depth", "raydist", "valid"):
+        assert torch.equal(some[key], whole[key][[4, 1]]), key

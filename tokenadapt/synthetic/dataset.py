@@ -121,8 +121,9 @@ class SyntheticDepthDataset(Dataset):
         out = render(scene, rays, ray_valid)
         return {"image": out.rgb, "depth": out.zdepth, "raydist": out.raydist, "valid": out.valid}
 
-    def stack(self, progress: bool = False) -> dict[str, torch.Tensor]:
-        """Render every item once: ``image (n, 3, H, W)`` uint8 (to save memory), the rest ``(n, H, W)``.
+    def stack(self, progress: bool = False, indices: Sequence[int] | None = None) -> dict[str, torch.Tensor]:
+        """Render every item (or the items ``indices``, in that order) once: ``image (n, 3, H, W)`` uint8 (to
+        save memory), the rest ``(n, H, W)``.
 
         Renders run on one thread: the renderer's tensors are small, and a second OpenMP thread
         slows it down many times over when another process holds the other core.
@@ -130,12 +131,11 @@ class SyntheticDepthDataset(Dataset):
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            return self._stack(progress)
+            return self._stack(progress, range(self.n) if indices is None else indices)
         finally:
             torch.set_num_threads(threads)
 
-    def _stack(self, progress: bool) -> dict[str, torch.Tensor]:
-        items = range(self.n)
+    def _stack(self, progress: bool, items: Sequence[int]) -> dict[str, torch.Tensor]:
         if progress:
             from tqdm import tqdm
 
