@@ -268,6 +268,9 @@ def main() -> None:
         raise SystemExit(f"--texture-jitter {args.texture_jitter}; expected a value in [0, 3] (log of the largest factor)")
     if not 1 <= args.block <= args.size:
         raise SystemExit(f"--block {args.block}; expected a block side in pixels between 1 and --size {args.size}")
+    if args.weights is not None and not os.path.isfile(args.weights):
+        raise SystemExit(f"--weights {args.weights!r} is not a file; pass a file written by scripts/train_sandbox.py "
+                         "(or leave --weights out for the shipped sandbox)")
     if args.training_set and (args.weights is None or args.fisheye or args.texture_jitter):
         raise SystemExit("--training-set scores the renders a model trained on: pass --weights (a file written by "
                          "scripts/train_sandbox.py) and no --fisheye or --texture-jitter")

@@ -66,6 +66,14 @@ def test_main_refuses_a_bad_block(tmp_path, monkeypatch):
         zero_shot.main()
 
 
+def test_main_refuses_a_missing_weights_file_in_one_line(tmp_path, monkeypatch):
+    missing = tmp_path / "nope.safetensors"
+    monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--weights", str(missing), "--training-set"])
+    with pytest.raises(SystemExit, match="is not a file"):
+        zero_shot.main()
+    assert not missing.exists()
+
+
 def test_training_set_scores_the_renders_the_model_trained_on(tmp_path, monkeypatch, load_script):
     from tokenadapt_lab.sandbox_train import training_set
 
