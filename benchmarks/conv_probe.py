@@ -40,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--widths", type=int, nargs="+", default=[24, 48, 96, 192, 192],
                         help="U-Net channels per level, finest first (default %(default)s: 2.76 M parameters)")
     parser.add_argument("--n", type=int, default=128, help="test and training renders scored per family (default %(default)s)")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default=defaults.precision,
+                        help="bf16: the forward pass under bfloat16 autocast (default %(default)s)")
+    parser.add_argument("--snapshot-every", type=int, default=0, metavar="STEPS",
+                        help="also score the probe every STEPS steps, mid-schedule (default: only at the end)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", default=None, help="also write every number to this JSON file")
     args = parser.parse_args(argv)
@@ -49,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("steps", "train_images", "n"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
+    if args.snapshot_every < 0:
+        parser.error(f"--snapshot-every {args.snapshot_every}; expected a positive number of steps (or 0: only at the end)")
     try:
         ConvUNetProbe(tuple(args.widths))  # its own check of the widths, before anything is rendered
     except ValueError as err:
@@ -65,31 +71,44 @@ def run(args: argparse.Namespace, defaults, families: tuple[str, ...]) -> str:
     from tokenadapt_lab.sandbox_train import fit, training_set
 
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images, seed=args.seed,
-                              families=families, pinhole_fov_range=tuple(args.fov_range))
+                              families=families, pinhole_fov_range=tuple(args.fov_range), precision=args.precision)
     t0 = time.time()
     torch.manual_seed(cfg.seed)  # as train_sandbox: rendering leaves the global generator alone
     train_set = training_set(cfg)
     train, val = train_set.stack(), training_set(cfg, "val").stack()
+    camera = Pinhole.from_fov(TEST_FOV, cfg.image_size, cfg.image_size)
+
+    def score(model: torch.nn.Module) -> dict[str, dict]:
+        rows: dict[str, dict] = {}
+        for family in FAMILIES:
+            rows[family] = {"held_out": family not in families,
+                            "zero_shot": score_family(model, family, camera, args.n, TEST_SEED, MAX_DEPTH)}
+            if family in families:
+                rows[family]["training set"] = score_family(model, family, None, args.n, TEST_SEED, MAX_DEPTH,
+                                                            renders=training_renders(train_set, family, args.n))
+        return rows
+
+    snapshots: dict[int, dict] = {}
+
+    def snapshot(step: int, model: torch.nn.Module) -> None:
+        snapshots[step] = score(model)
+        print(table(snapshots[step], time.time() - t0, step), flush=True)
+
     model = ConvUNetProbe(tuple(args.widths))
-    fit(model, train, val, cfg, log=lambda msg: print(msg, flush=True))
+    fit(model, train, val, cfg, log=lambda msg: print(msg, flush=True), snapshot_every=args.snapshot_every,
+        snapshot=snapshot if args.snapshot_every else None)
     model.eval()
     seconds = time.time() - t0
-    camera = Pinhole.from_fov(TEST_FOV, cfg.image_size, cfg.image_size)
-    rows: dict[str, dict] = {}
-    for family in FAMILIES:
-        rows[family] = {"held_out": family not in families,
-                        "zero_shot": score_family(model, family, camera, args.n, TEST_SEED, MAX_DEPTH)}
-        if family in families:
-            rows[family]["training set"] = score_family(model, family, None, args.n, TEST_SEED, MAX_DEPTH,
-                                                        renders=training_renders(train_set, family, args.n))
+    rows = score(model)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"argv": sys.argv[1:], "train_seconds": seconds, "load_average": os.getloadavg()[0],
-                       "recipe": cfg.to_dict(), "widths": args.widths, "results": rows}, fh, indent=1)
+                       "recipe": cfg.to_dict(), "widths": args.widths, "results": rows,
+                       "snapshots": {str(k): v for k, v in snapshots.items()}}, fh, indent=1)
     return table(rows, seconds)
 
 
-def table(rows: dict[str, dict], seconds: float) -> str:
+def table(rows: dict[str, dict], seconds: float, step: int | None = None) -> str:
     """Markdown: per family, model / prior (a) and / prior (b) on unseen renders and on its training renders."""
     def ratios(r: dict | None) -> str:
         if r is None:
@@ -97,7 +116,8 @@ def table(rows: dict[str, dict], seconds: float) -> str:
         m = r["model"]["abs_rel"]
         return f"{m:.3f}: {m / r['ramp']['abs_rel']:.2f} / {m / r['mean map']['abs_rel']:.2f}"
 
-    lines = [f"conv probe, trained in {seconds:.0f} s; AbsRel: model / (a), model / (b) (credible <= {CREDIBLE})", "",
+    when = f"after {step} steps (mid-schedule), {seconds:.0f} s" if step is not None else f"trained in {seconds:.0f} s"
+    lines = [f"conv probe, {when}; AbsRel: model / (a), model / (b) (credible <= {CREDIBLE})", "",
              f"| family | held out | pinhole {TEST_FOV:g}°, unseen scenes | its own training renders |", "|---|---|---|---|"]
     for family, r in rows.items():
         lines.append(f"| {family} | {'yes' if r['held_out'] else 'no'} | {ratios(r['zero_shot'])} | "

@@ -19,6 +19,11 @@ sound at any angle) on every pixel that hits a surface within ``--max-depth``:
 - ``pooled truth``: reference (c), not a prior: the truth's inverse ray distance averaged in
   ``--block``-pixel blocks (16: a 4 x 4 grid at 64 px) and aligned like the model. It says how
   coarse a prediction may be and still pass the bar: knowing depth only at that scale is enough.
+- ``true zdepth``: reference (d), where every scored pixel is in front of the camera (pinholes): the
+  truth's inverse **z-depth** aligned like the model. A perfect z-depth model (the sandbox and the
+  foundation models predict z-depth disparity) scores this, not 0: scale and shift in inverse ray
+  distance cannot undo the ``cos`` of each pixel's angle between the two. It is the protocol's floor
+  for such a model.
 
 AbsRel and delta1 are computed per image and averaged. ``model / prior`` is the ratio of AbsRel;
 a model that generalises is clearly better than both priors (ratio <= 0.8, ``credible``). The
@@ -92,7 +97,7 @@ def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> d
     data = SyntheticDepthDataset(family, camera, n, seed=seed)
     rays, ray_valid = camera_rays(camera)
     gen = torch.Generator().manual_seed(seed)
-    images, raydists = [], []
+    images, raydists, zdepths = [], [], []
     for i in range(n):
         scene = sample_scene(family, data.scene_seed(i))
         k = scene.material_tint.shape[0]
@@ -101,7 +106,8 @@ def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> d
         out = render(dataclasses.replace(scene, material_scale=scale), rays, ray_valid)
         images.append((out.rgb * 255).round().to(torch.uint8))
         raydists.append(out.raydist)
-    return {"image": torch.stack(images), "raydist": torch.stack(raydists)}
+        zdepths.append(out.zdepth)
+    return {"image": torch.stack(images), "raydist": torch.stack(raydists), "depth": torch.stack(zdepths)}
 
 
 def recorded_training_set(weights: str):
@@ -154,8 +160,17 @@ def score_family(model, family: str, camera, n: int, seed: int, max_depth: float
         "ramp": raydist_scores(fit_least_squares(ramp_bowl_basis(b, h, w), raydist, mask), raydist, mask, max_depth),
         "mean map": raydist_scores(mean_map.expand(b, h, w), raydist, mask, max_depth),
         "pooled truth": {**raydist_scores(pooled_truth(raydist, mask, block), raydist, mask, max_depth), "block": block},
+        "true zdepth": true_zdepth_scores(data.get("depth"), raydist, mask, max_depth),
         "pixels_valid": float(mask.float().mean()),
     }
+
+
+def true_zdepth_scores(zdepth: torch.Tensor | None, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict | None:
+    """Reference (d): the truth's inverse z-depth scored like the model; ``None`` without z-depth, or where a scored
+    pixel is not in front of the camera (a lens past 180 degrees has no z-depth there)."""
+    if zdepth is None or not bool((zdepth[mask] > 0).all()):
+        return None
+    return raydist_scores(torch.where(mask, 1.0 / zdepth.clamp_min(1e-6), 0.0), raydist, mask, max_depth)
 
 
 def figure_rows(model, family: str, camera, seed: int, max_depth: float, k: int = 8) -> torch.Tensor:
@@ -197,15 +212,16 @@ def _print_table(lens: str, rows: dict[str, dict]) -> None:
     print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
     block = next(iter(rows.values()))["pooled truth"]["block"]
     print(f"| family | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible (<= 0.8 both) "
-          f"| (c) truth in {block}-px blocks / (a) |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"| (c) truth in {block}-px blocks / (a) | (d) true z-depth / (a) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for family, r in rows.items():
-        m, a, b, c = r["model"], r["ramp"], r["mean map"], r["pooled truth"]
+        m, a, b, c, d = r["model"], r["ramp"], r["mean map"], r["pooled truth"], r["true zdepth"]
         ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
         ok = "yes" if max(ra, rb) <= CREDIBLE else "no"
+        floor = "-" if d is None else f"{d['abs_rel']:.3f} ({d['abs_rel'] / a['abs_rel']:.2f})"
         print(f"| {family} | {m['abs_rel']:.3f} / {m['delta1']:.3f} | {a['abs_rel']:.3f} / {a['delta1']:.3f} | "
               f"{b['abs_rel']:.3f} / {b['delta1']:.3f} | {ra:.2f} | {rb:.2f} | {ok} | "
-              f"{c['abs_rel']:.3f} ({c['abs_rel'] / a['abs_rel']:.2f}) |", flush=True)
+              f"{c['abs_rel']:.3f} ({c['abs_rel'] / a['abs_rel']:.2f}) | {floor} |", flush=True)
 
 
 def score_lenses(model, families: list[str], args: argparse.Namespace) -> dict[str, dict]:

@@ -20,7 +20,7 @@ import torch
 from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
-from tokenadapt_lab.sandbox_train import SandboxTrainConfig, train_sandbox
+from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, SandboxTrainConfig, train_sandbox
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,6 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
+    parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision,
+                        help="bf16: the forward pass under bfloat16 autocast, about 1.5x faster on a CPU with "
+                             "AVX512-BF16 and on GPUs (default %(default)s)")
+    parser.add_argument("--target", choices=tuple(TARGETS), default=defaults.target,
+                        help="what the predicted disparity inverts: z-depth (the foundation models' output, default) or "
+                             "raydist (what zero_shot.py compares; a lab model the recipe's z-depth teachers do not take)")
+    parser.add_argument("--snapshot-every", type=int, default=0, metavar="STEPS",
+                        help="also write the model every STEPS steps, beside --out as NAME.stepN.safetensors (default: never)")
     parser.add_argument("--device", default="cpu", help="train there, e.g. cuda (default %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
@@ -63,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("steps", "train_images", "batch_size", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
+    if args.snapshot_every < 0:
+        parser.error(f"--snapshot-every {args.snapshot_every}; expected a positive number of steps (or 0: no snapshots)")
 
     try:
         device = torch.device(args.device)
@@ -89,9 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,
-                              augment=AugmentConfig() if args.augment else None)
+                              augment=AugmentConfig() if args.augment else None, precision=args.precision, target=args.target)
     t0 = time.time()
-    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device)
+    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device,
+                                 snapshot_every=args.snapshot_every)
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
           f"delta1 {summary['val_delta1']:.3f}")
     return 0

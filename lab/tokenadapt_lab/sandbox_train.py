@@ -23,7 +23,14 @@ from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, norm
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["SandboxTrainConfig", "fit", "train_sandbox", "training_set"]
+__all__ = ["PRECISIONS", "TARGETS", "SandboxTrainConfig", "fit", "snapshot_path", "train_sandbox", "training_set"]
+
+PRECISIONS = ("fp32", "bf16")
+"""``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
+TARGETS = {"zdepth": "depth", "raydist": "raydist"}
+"""``SandboxTrainConfig.target`` values and the render key (``SyntheticDepthDataset.stack``) each trains on. A
+``"raydist"`` sandbox predicts inverse ray distance: a lab model for the zero-shot study, not a stand-in the recipe's
+z-depth teachers (``RecipeConfig.loss_depth``) know how to convert."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +52,16 @@ class SandboxTrainConfig:
     log_every: int = 250
     augment: AugmentConfig | None = None  # photometric jitter + zoom (tokenadapt_lab.augment); None: flips only
     model: SandboxConfig = SandboxConfig()
+    precision: str = "fp32"  # "bf16": the model's forward under bfloat16 autocast (loss, weights, optimiser in fp32)
+    target: str = "zdepth"  # what the relative disparity inverts: z-depth (as MiDaS / Depth Anything), or "raydist"
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGETS:
+            raise ValueError(f"target={self.target!r}; expected one of {tuple(TARGETS)} (z-depth, as the foundation "
+                             "models, or ray distance, what the zero-shot and fisheye protocols compare)")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision={self.precision!r}; expected one of {PRECISIONS} "
+                             "('bf16' autocasts the forward pass, about 1.5x faster on a CPU with AVX512-BF16)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -77,6 +94,7 @@ def train_sandbox(
     progress: bool = True,
     out: str | Path | None = None,
     device: str | torch.device = "cpu",
+    snapshot_every: int = 0,
 ) -> tuple[SandboxDepthModel, dict[str, Any]]:
     """Train a sandbox model from scratch with recipe ``cfg`` and save it (atomically).
 
@@ -89,12 +107,19 @@ def train_sandbox(
             ``load_sandbox_model()`` looks.
         device: where the model trains; renders stay on the CPU and each batch moves there
             (the weights file is written from CPU tensors either way).
+        snapshot_every: also write the model after every this many steps (0: never), beside ``out`` as
+            ``NAME.stepN.safetensors`` with the same metadata plus ``snapshot_step``: a long run keeps what it
+            learned if stopped, and one run shows the scores along its schedule (mid-schedule weights are not
+            those of a shorter run: the learning rate has not decayed yet).
 
     Returns:
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
         loss, held-out AbsRel / delta1, wall time, recipe) also stored in the file's metadata.
     """
     cfg = cfg if cfg is not None else SandboxTrainConfig()
+    if snapshot_every < 0:
+        raise ValueError(f"snapshot_every={snapshot_every}; expected 0 (no snapshots) or a positive step count")
+    path = Path(out if out is not None else default_weights_path())
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     train = training_set(cfg).stack(progress=progress)
@@ -102,25 +127,47 @@ def train_sandbox(
     log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
         f"in {time.time() - t0:.0f} s")
 
+    def summary_of(model: SandboxDepthModel, running: float | None) -> dict[str, Any]:
+        scores = evaluate(model, val, target=cfg.target)
+        return {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
+                "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "device": str(device),
+                "recipe": cfg.to_dict()}
+
+    def snapshot(step: int, model: torch.nn.Module) -> None:
+        assert isinstance(model, SandboxDepthModel)
+        written = save_sandbox_model(model, snapshot_path(path, step), extra={**summary_of(model, None), "snapshot_step": step})
+        log(f"wrote snapshot {written}")
+
     model = SandboxDepthModel(cfg.model).to(device)
-    running = fit(model, train, val, cfg, log, device)
+    running = fit(model, train, val, cfg, log, device, snapshot_every, snapshot if snapshot_every else None)
     model.eval()
-    scores = evaluate(model, val)
+    summary = summary_of(model, running)
     model = model.cpu()
-    summary = {"final_loss": running, "val_abs_rel": scores["abs_rel"], "val_delta1": scores["delta1"],
-               "train_seconds": time.time() - t0, "threads": torch.get_num_threads(), "device": str(device), "recipe": cfg.to_dict()}
-    path = save_sandbox_model(model, out if out is not None else default_weights_path(), extra=summary)
+    path = save_sandbox_model(model, path, extra=summary)
     log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return model, summary
 
 
+def snapshot_path(out: str | Path, step: int) -> Path:
+    """Where ``train_sandbox(out=out, snapshot_every=...)`` writes the model after ``step`` steps."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.step{step}{out.suffix}")
+
+
 def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], cfg: SandboxTrainConfig,
-        log: Callable[[str], None] = print, device: str | torch.device = "cpu") -> float:
+        log: Callable[[str], None] = print, device: str | torch.device = "cpu", snapshot_every: int = 0,
+        snapshot: Callable[[int, torch.nn.Module], None] | None = None) -> float:
     """The recipe's optimisation of ``model`` (any module mapping images to relative disparity, already on
     ``device``) on stacked renders ``train``, scored on ``val`` every ``cfg.log_every`` steps; the running loss.
 
+    ``snapshot(step, model)`` runs after every ``snapshot_every`` steps (not after the last: the caller has the
+    model then), with the model in eval mode; training resumes unchanged after it (it must not alter the model).
     ``train_sandbox`` calls it on a ``SandboxDepthModel``; ``benchmarks/conv_probe.py`` on a convolutional probe.
     """
+    if snapshot_every < 0 or (snapshot_every and snapshot is None):
+        raise ValueError(f"snapshot_every={snapshot_every} with snapshot={snapshot!r}; expected 0, or a positive "
+                         "step count together with a snapshot callable")
+    device_type = torch.device(device).type
     log(f"model: {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters")
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "pos_embed" not in n]
     rest = [p for n, p in model.named_parameters() if p.ndim < 2 or "pos_embed" in n]
@@ -138,7 +185,7 @@ def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, t
     for step in range(cfg.steps):
         idx = torch.randint(n, (cfg.batch_size,), generator=gen)
         images = train["image"][idx].float() / 255
-        depth, mask = train["depth"][idx], train["valid"][idx]
+        depth, mask = train[TARGETS[cfg.target]][idx], train["valid"][idx]
         flip = torch.rand(cfg.batch_size, generator=gen) < 0.5
         images = torch.where(flip[:, None, None, None], images.flip(-1), images)
         depth = torch.where(flip[:, None, None], depth.flip(-1), depth)
@@ -149,8 +196,9 @@ def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, t
         gt = normalized_disparity(depth, mask)
         for group in opt.param_groups:
             group["lr"] = lr_at(step)
-        pred = model(images)
-        loss, aligned = ssi_loss(pred, gt, mask)
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+            pred = model(images)
+        loss, aligned = ssi_loss(pred.float(), gt, mask)
         loss = loss + cfg.grad_weight * gradient_matching_loss(aligned, gt, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -158,21 +206,27 @@ def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, t
         opt.step()
         running = loss.item() if step == 0 else 0.98 * running + 0.02 * loss.item()
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            scores = evaluate(model, val)
+            scores = evaluate(model, val, target=cfg.target)
             model.train()
             log(f"step {step + 1}/{cfg.steps} loss {running:.4f} val AbsRel {scores['abs_rel']:.3f} "
                 f"d1 {scores['delta1']:.3f} ({time.time() - t_train:.0f} s)")
+        if snapshot is not None and snapshot_every and (step + 1) % snapshot_every == 0 and step + 1 < cfg.steps:
+            model.eval()
+            snapshot(step + 1, model)
+            model.train()
     return running
 
 
 @torch.no_grad()
-def evaluate(model: SandboxDepthModel, data: dict[str, torch.Tensor], batch_size: int = 32) -> dict[str, float]:
-    """AbsRel / delta1 of ``model`` on stacked renders (``SyntheticDepthDataset.stack`` output)."""
+def evaluate(model: SandboxDepthModel, data: dict[str, torch.Tensor], batch_size: int = 32,
+             target: str = "zdepth") -> dict[str, float]:
+    """AbsRel / delta1 of ``model`` on stacked renders (``SyntheticDepthDataset.stack`` output), against the
+    ``target`` it trained on (``SandboxTrainConfig.target``)."""
     model.eval()
     device = next(model.parameters()).device
     preds = [model(data["image"][i : i + batch_size].to(device).float() / 255).cpu()
              for i in range(0, data["image"].shape[0], batch_size)]
-    # The library's protocol; pinhole renders, so z-depth, aligned by scale and shift in disparity.
-    rows = score_batch(torch.cat(preds), data["depth"], data["valid"], output_kind="disparity", depth="zdepth",
-                       angle_bins=())
+    # The library's protocol on pinhole renders: the target depth, aligned by scale and shift in its inverse.
+    rows = score_batch(torch.cat(preds), data[TARGETS[target]], data["valid"], output_kind="disparity", depth=target,
+                       gt_kind=target, angle_bins=())
     return mean_scores(rows)

@@ -107,3 +107,25 @@ def _recipe_of(weights):
 
     with safe_open(str(weights), "pt") as fh:
         return json.loads(fh.metadata()["extra"])["recipe"]
+
+
+def test_true_zdepth_is_the_floor_of_a_perfect_z_model_and_is_left_out_past_90_degrees():
+    from tokenadapt.fisheye import KannalaBrandt
+
+    class PerfectZ(torch.nn.Module):  # predicts the exact inverse z-depth of the renders it is given, in order
+        def __init__(self, zdepth):
+            super().__init__()
+            self.inv, self.at = 1 / zdepth.clamp_min(1e-6), 0
+
+        def forward(self, images):
+            out = self.inv[self.at : self.at + images.shape[0]]
+            self.at += images.shape[0]
+            return out
+
+    pinhole = Pinhole.from_fov(90, 32, 32)
+    data = SyntheticDepthDataset("room", pinhole, 3, seed=5).stack()
+    row = zero_shot.score_family(PerfectZ(data["depth"]), "room", pinhole, 3, 5, 80.0)
+    assert row["true zdepth"] == row["model"]  # the model is exactly the reference
+    assert 0.02 < row["true zdepth"]["abs_rel"] < row["ramp"]["abs_rel"]  # not 0: z-disparity is not inverse ray distance
+    wide = KannalaBrandt.equidistant(200, 32, 32)
+    assert zero_shot.score_family(PerfectZ(data["depth"]), "room", wide, 3, 5, 80.0)["true zdepth"] is None

@@ -26,6 +26,8 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--train-images", "-3"], "--train-images -3"),
     (["--device", "nonsense"], "--device nonsense"),
     (["--stem", "hybrid", "--patch-size", "4"], "--stem hybrid with --patch-size 4"),
+    (["--snapshot-every", "-1"], "--snapshot-every -1"),
+    (["--precision", "fp16"], "invalid choice: 'fp16'"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
@@ -54,3 +56,23 @@ def test_hybrid_stem_is_recorded_and_its_training_set_re_renders_item_by_item(tm
     assert not torch.equal(train[0]["image"], val[0]["image"])  # validation renders are other scenes
     with pytest.raises(ValueError, match="split='test'"):
         training_set(recipe, "test")
+
+
+def test_bf16_snapshots_are_written_beside_the_weights_with_their_step(tmp_path, load_script):
+    from tokenadapt.synthetic.sandbox import load_sandbox_model
+    from tokenadapt_lab.sandbox_train import snapshot_path
+
+    out = tmp_path / "b.safetensors"
+    assert load_script("train_sandbox").main(["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
+                                              "--heads", "2", "--features", "8", "--precision", "bf16",
+                                              "--snapshot-every", "2", "--out", str(out)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.safetensors", "b.step2.safetensors"]
+    assert snapshot_path(out, 2) == tmp_path / "b.step2.safetensors"
+    metas = []
+    for path in (out, snapshot_path(out, 2)):
+        with safe_open(str(path), "pt") as fh:
+            metas.append(json.loads(fh.metadata()["extra"]))
+        load_sandbox_model(path)  # each a complete model file
+    final, snap = metas
+    assert final["recipe"]["precision"] == "bf16" and snap["recipe"] == final["recipe"]
+    assert snap["snapshot_step"] == 2 and "snapshot_step" not in final and snap["final_loss"] is None
