@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from tokenadapt.synthetic import families_except, family_names
-from tokenadapt.synthetic.sandbox import default_weights_path
+from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
 from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, SandboxTrainConfig, train_sandbox
 
@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="patch projection (ViT, the shipped model's), a convolutional stem that also feeds the "
                              "decoder's finest stage, or 'hybrid': a convolutional encoder at strides 1, 2, 4 whose maps "
                              "feed the decoder stages of those strides (DPT-Hybrid with U-Net skips; patch size 8)")
+    parser.add_argument("--stem-widths", type=int, nargs=3, default=None, metavar=("W1", "W2", "W4"),
+                        help="--stem hybrid: channels of its stride-1, -2 and -4 stages (default: 24 48 96)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -96,6 +98,15 @@ def main(argv: list[str] | None = None) -> int:
                                     features=args.features or model.features)
     if args.stem:
         model = dataclasses.replace(model, stem=args.stem)
+    if args.stem_widths:
+        if model.stem != "hybrid":
+            parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))} with --stem {model.stem}; the widths "
+                         "are the hybrid encoder's, so add --stem hybrid")
+        model = dataclasses.replace(model, stem_widths=tuple(args.stem_widths))
+        try:
+            SandboxDepthModel(model)  # its own check of the widths, before anything is rendered
+        except ValueError as err:
+            parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))}: {err}")
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,

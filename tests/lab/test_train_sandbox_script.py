@@ -27,6 +27,8 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--device", "nonsense"], "--device nonsense"),
     (["--stem", "hybrid", "--patch-size", "4"], "--stem hybrid with --patch-size 4"),
     (["--snapshot-every", "-1"], "--snapshot-every -1"),
+    (["--stem-widths", "16", "32", "64"], "add --stem hybrid"),
+    (["--stem", "hybrid", "--stem-widths", "16", "0", "64"], "--stem-widths 16 0 64: stem='hybrid'"),
     (["--precision", "fp16"], "invalid choice: 'fp16'"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
@@ -43,11 +45,13 @@ def test_hybrid_stem_is_recorded_and_its_training_set_re_renders_item_by_item(tm
 
     out = tmp_path / "h.safetensors"
     assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
-                                              "--heads", "2", "--features", "8", "--stem", "hybrid", "--families",
+                                              "--heads", "2", "--features", "8", "--stem", "hybrid",
+                                              "--stem-widths", "8", "16", "24", "--families",
                                               "room", "clutter", "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
         meta = fh.metadata()
-    assert json.loads(meta["config"])["stem"] == "hybrid"
+    config = json.loads(meta["config"])
+    assert config["stem"] == "hybrid" and config["stem_widths"] == [8, 16, 24]
     recipe = json.loads(meta["extra"])["recipe"]
     train, val = training_set(recipe), training_set(recipe, "val")
     assert len(train) == 6 and len(val) == recipe["val_images"] and train.families == ("room", "clutter")
