@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     from tokenadapt.synthetic import families_except
     from tokenadapt.synthetic.scenes import FAMILIES
     from tokenadapt_lab.probes import ConvUNetProbe
-    from tokenadapt_lab.sandbox_train import SandboxTrainConfig
+    from tokenadapt_lab.sandbox_train import PRECISIONS, SandboxTrainConfig
 
     defaults = SandboxTrainConfig()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--widths", type=int, nargs="+", default=[24, 48, 96, 192, 192],
                         help="U-Net channels per level, finest first (default %(default)s: 2.76 M parameters)")
     parser.add_argument("--n", type=int, default=128, help="test and training renders scored per family (default %(default)s)")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default=defaults.precision,
+    parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision,
                         help="bf16: the forward pass under bfloat16 autocast (default %(default)s)")
     parser.add_argument("--snapshot-every", type=int, default=0, metavar="STEPS",
                         help="also score the probe every STEPS steps, mid-schedule (default: only at the end)")
@@ -96,7 +96,7 @@ def run(args: argparse.Namespace, defaults, families: tuple[str, ...]) -> str:
 
     model = ConvUNetProbe(tuple(args.widths))
     fit(model, train, val, cfg, log=lambda msg: print(msg, flush=True), snapshot_every=args.snapshot_every,
-        snapshot=snapshot if args.snapshot_every else None)
+        snapshot=snapshot)
     model.eval()
     seconds = time.time() - t0
     rows = score(model)

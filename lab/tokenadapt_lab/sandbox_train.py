@@ -139,7 +139,7 @@ def train_sandbox(
         log(f"wrote snapshot {written}")
 
     model = SandboxDepthModel(cfg.model).to(device)
-    running = fit(model, train, val, cfg, log, device, snapshot_every, snapshot if snapshot_every else None)
+    running = fit(model, train, val, cfg, log, device, snapshot_every, snapshot)
     model.eval()
     summary = summary_of(model, running)
     model = model.cpu()
