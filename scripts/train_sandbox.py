@@ -29,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps (default %(default)s)")
     parser.add_argument("--train-images", type=int, default=defaults.train_images, help="renders in the fixed training set")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--lr", type=float, default=defaults.lr, help="AdamW peak learning rate (default %(default)s)")
+    parser.add_argument("--warmup", type=int, default=defaults.warmup,
+                        help="linear warm-up steps before the cosine decay (default %(default)s)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--families", nargs="+", default=None,
                         help="scene families to train on (default: room street); 'all' for every registered family")
@@ -48,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
                              "feed the decoder stages of those strides (DPT-Hybrid with U-Net skips; patch size 8)")
     parser.add_argument("--stem-widths", type=int, nargs=3, default=None, metavar=("W1", "W2", "W4"),
                         help="--stem hybrid: channels of its stride-1, -2 and -4 stages (default: 24 48 96)")
+    parser.add_argument("--decoder", choices=("dpt", "unet"), default=None,
+                        help="DPT's fusion decoder (the shipped model's), or 'unet': with --stem hybrid, a U-Net up path "
+                             "over the encoder's stride-4, -2, -1 maps (TransUNet's layout)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -73,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("steps", "train_images", "batch_size", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
+    if not args.lr > 0 or args.lr >= 1:
+        parser.error(f"--lr {args.lr}; expected a learning rate in (0, 1), e.g. {defaults.lr}")
+    if args.warmup < 0:
+        parser.error(f"--warmup {args.warmup}; expected 0 or more steps (runs shorter than it only ramp up)")
     if args.snapshot_every < 0:
         parser.error(f"--snapshot-every {args.snapshot_every}; expected a positive number of steps (or 0: no snapshots)")
 
@@ -98,6 +108,11 @@ def main(argv: list[str] | None = None) -> int:
                                     features=args.features or model.features)
     if args.stem:
         model = dataclasses.replace(model, stem=args.stem)
+    if args.decoder:
+        if args.decoder == "unet" and model.stem != "hybrid":
+            parser.error(f"--decoder unet with --stem {model.stem}; its up path concatenates the hybrid encoder's "
+                         "maps, so add --stem hybrid")
+        model = dataclasses.replace(model, decoder=args.decoder)
     if args.stem_widths:
         if model.stem != "hybrid":
             parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))} with --stem {model.stem}; the widths "
@@ -108,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))}: {err}")
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
-                              batch_size=args.batch_size, seed=args.seed, families=families,
+                              batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,
                               augment=AugmentConfig() if args.augment else None, precision=args.precision, target=args.target)
     t0 = time.time()

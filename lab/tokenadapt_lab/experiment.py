@@ -88,7 +88,7 @@ def sandbox_adapter(model: SandboxDepthModel | None = None) -> GenericAdapter:
     """The sandbox model behind the depth-adapter interface (it normalizes inside)."""
     model = model if model is not None else load_sandbox_model()
     return GenericAdapter(model, blocks=list(model.blocks), patch_size=model.patch_size, mean=(0.0, 0.0, 0.0),
-                          std=(1.0, 1.0, 1.0), output_kind="disparity", decoder=[*model.fusion, model.head])
+                          std=(1.0, 1.0, 1.0), output_kind="disparity", decoder=model.decoder_stages())
 
 
 def source_camera(cfg: ExperimentConfig) -> Pinhole:

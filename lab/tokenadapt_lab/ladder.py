@@ -136,7 +136,7 @@ def _tokens(model: nn.Module, m: int) -> Trainable:
 def _switchable_decoder(model: nn.Module, kind: str, with_tokens: bool, m: int = 8) -> Trainable:
     """A decoder adapter owned by a token set (`tokenadapt.decoder`): on with the set, off with it."""
     tokens = add_calibration_tokens(model, m=m, name="fisheye", generator=torch.Generator().manual_seed(0),
-                                    decoder=[*model.fusion, model.head], decoder_kind=kind, decoder_rank=4,
+                                    decoder=model.decoder_stages(), decoder_kind=kind, decoder_rank=4,
                                     with_tokens=with_tokens)
 
     return Trainable(tokens.parameters_of("fisheye"), _using(tokens), tokens.disabled, True)

@@ -95,6 +95,7 @@ CONV = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1
 
 HYBRID = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16, stem="hybrid",
                        stem_widths=(8, 12, 16))
+UNET = SandboxConfig(**{**HYBRID.to_dict(), "decoder": "unet"})
 
 
 @pytest.mark.parametrize("patch", [4, 8, 16])
@@ -110,7 +111,7 @@ def test_conv_stem_shapes_and_its_decoder_skip(patch):
         assert not torch.equal(model(x), out)  # the stride-2 stem map reaches the decoder
 
 
-@pytest.mark.parametrize("config", [CONV, HYBRID], ids=["conv", "hybrid"])
+@pytest.mark.parametrize("config", [CONV, HYBRID, UNET], ids=["conv", "hybrid", "hybrid-unet"])
 def test_conv_and_hybrid_stems_tokens_off_bit_exact_and_round_trip(tmp_path, config):
     import tokenadapt as ta
 
@@ -161,3 +162,56 @@ def test_hybrid_stem_shapes_and_every_skip_reaches_the_output():
 def test_hybrid_stem_bad_options_raise(options, match):
     with pytest.raises(ValueError, match=match):
         SandboxDepthModel(SandboxConfig(**{**HYBRID.to_dict(), **options}))
+
+
+def test_unet_decoder_shapes_and_every_encoder_map_and_tap_reaches_the_output():
+    model = SandboxDepthModel(UNET).eval()
+    assert not hasattr(model, "fusion") and not hasattr(model, "hybrid_skips")  # no DPT decoder alongside
+    x = torch.rand(2, 3, 40, 56)
+    with torch.no_grad():
+        out = model(x)
+        assert out.shape == (2, 40, 56) and bool((out >= 0).all()) and bool(torch.isfinite(out).all())
+        for k, up in enumerate(model.ups):  # strides 4, 2, 1: the channels after the up-sampled ones are the skip's
+            conv = up[0][0]
+            saved = conv.weight.clone()
+            conv.weight[:, conv.in_channels - UNET.stem_widths[2 - k]:] = 0
+            assert not torch.equal(model(x), out), f"the stride-{4 >> k} encoder map does not reach the output"
+            conv.weight.copy_(saved)
+        per_tap = UNET.embed_dim
+        for t in range(4):  # each tap's block output is read
+            saved = model.bottleneck.weight.clone()
+            model.bottleneck.weight[:, t * per_tap:(t + 1) * per_tap] = 0
+            assert not torch.equal(model(x), out), f"tap {t} does not reach the output"
+            model.bottleneck.weight.copy_(saved)
+        assert torch.equal(model(x), out)
+
+
+def test_decoder_stages_name_the_modules_that_decode():
+    dpt, unet = SandboxDepthModel(HYBRID), SandboxDepthModel(UNET)
+    assert dpt.decoder_stages() == [*dpt.fusion, dpt.head]
+    assert unet.decoder_stages() == [unet.bottleneck, *unet.ups, unet.head]
+
+
+def test_unet_decoder_takes_a_decoder_adapter_switched_with_its_tokens():
+    import tokenadapt as ta
+
+    model = SandboxDepthModel(UNET).eval()
+    x = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        base = model(x)
+        tokens = ta.add_calibration_tokens(model, m=2, decoder=model.decoder_stages(), decoder_kind="affine")
+        for p in tokens.parameters_of(tokens.active):
+            torch.nn.init.normal_(p, std=0.5)
+        on = model(x)
+        with tokens.disabled():
+            off = model(x)
+    assert torch.equal(off, base) and not torch.equal(on, base)
+
+
+@pytest.mark.parametrize("options, match", [({"decoder": "fpn"}, "decoder='fpn'"),
+                                            ({"decoder": "unet", "stem": "patch"}, "stem='patch'"),
+                                            ({"decoder": "unet", "stem": "conv"}, "decoder='unet' with stem='hybrid'")])
+def test_unet_decoder_bad_options_raise(options, match):
+    with pytest.raises(ValueError, match=match):
+        SandboxDepthModel(SandboxConfig(**{**UNET.to_dict(), **options}))
+    assert SandboxConfig.from_dict({"stem": "hybrid"}).decoder == "dpt"  # files written before the option load as DPT

@@ -70,7 +70,7 @@ class GenericAdapter(DepthAdapter):
         output_kind: ``"disparity"`` or ``"depth"``.
         decoder: the decoder's stages in the order they run (each returning ``(B, C, h, w)``),
             for a decoder adapter; ``None``: the model offers none. For the sandbox model:
-            ``[*model.fusion, model.head]``.
+            ``model.decoder_stages()``.
 
     >>> import timm
     >>> class TinyDepth(nn.Module):

@@ -51,6 +51,11 @@ class SandboxConfig:
     # strides (DPT-Hybrid's ResNet stages, with U-Net skips down to full resolution); p must be 8.
     stem: str = "patch"
     stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2 and -4 stages' widths
+    # "dpt": DPT's reassemble + fusion decoder. "unet" (stem="hybrid" only): the four taps, layer-normed and
+    # concatenated, 1x1 to the stride-8 width, then a U-Net up path (bilinear up, concatenate the encoder's
+    # stride-4, -2, -1 map, two conv + GroupNorm + ReLU) and a 1x1 head: TransUNet's layout, the decoder of
+    # ``tokenadapt_lab.probes.ConvUNetProbe`` with the ViT in place of its two coarsest levels.
+    decoder: str = "dpt"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -144,7 +149,8 @@ class _HybridStem(nn.Module):
 
 
 class SandboxDepthModel(nn.Module):
-    """ViT encoder (patch ``p``) + DPT decoder; taps reassembled at strides ``p/2, p, 2p, 4p``.
+    """ViT encoder (patch ``p``) + DPT decoder; taps reassembled at strides ``p/2, p, 2p, 4p`` (or, with
+    ``decoder="unet"``, the hybrid encoder's U-Net up path: ``SandboxConfig.decoder``).
 
     Args:
         config: the architecture; defaults give about 4 M parameters.
@@ -173,6 +179,9 @@ class SandboxDepthModel(nn.Module):
             raise ValueError(f"stem='hybrid' with patch_size={cfg.patch_size} and stem_widths={cfg.stem_widths}: its "
                              "encoder has stages at strides 1, 2 and 4 before the stride-8 tokens, so use patch_size=8 "
                              "and three positive widths (e.g. (24, 48, 96))")
+        if cfg.decoder not in ("dpt", "unet") or (cfg.decoder == "unet" and cfg.stem != "hybrid"):
+            raise ValueError(f"decoder={cfg.decoder!r} with stem={cfg.stem!r}; use decoder='dpt' (any stem), or "
+                             "decoder='unet' with stem='hybrid' (its up path concatenates the hybrid encoder's maps)")
         if cfg.stem == "conv" and (cfg.patch_size < 2 or cfg.patch_size & (cfg.patch_size - 1)):
             raise ValueError(f"patch_size={cfg.patch_size} with stem='conv': the stem halves the image log2(p) times, "
                              "so p must be a power of two >= 2 (e.g. 8)")
@@ -188,6 +197,7 @@ class SandboxDepthModel(nn.Module):
             self.stem_skip = nn.Conv2d(self.patch_embed.skip_channels, f, 3, padding=1, **kw)
         else:
             self.patch_embed = _HybridStem(c, cfg.stem_widths, **kw)
+        if cfg.stem == "hybrid" and cfg.decoder == "dpt":
             w1, w2, w4 = cfg.stem_widths
             # stride 4 joins the finest tap, stride 2 the fused map, stride 1 the head's full-resolution stage
             self.hybrid_skips = nn.ModuleList([nn.Conv2d(w4, f, 3, padding=1, **kw), nn.Conv2d(w2, f, 3, padding=1, **kw),
@@ -197,6 +207,9 @@ class SandboxDepthModel(nn.Module):
             [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
         )
         self.tap_norms = nn.ModuleList([nn.LayerNorm(c, **kw) for _ in range(4)])
+        if cfg.decoder == "unet":
+            self._build_unet_decoder(cfg, **kw)
+            return
         widths = (f // 2, f, f * 2, f * 2)
         self.reassemble = nn.ModuleList(
             [
@@ -215,8 +228,30 @@ class SandboxDepthModel(nn.Module):
             nn.ReLU(),
             nn.Conv2d(32, 1, 1, **kw),
         )
+        self._register_normalisation()
+
+    def _register_normalisation(self) -> None:
         self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
+
+    def _build_unet_decoder(self, cfg: SandboxConfig, **kw: Any) -> None:
+        w1, w2, w4 = cfg.stem_widths
+        width = 2 * w4  # the hybrid encoder's stride-8 width
+        self.bottleneck = nn.Conv2d(4 * cfg.embed_dim, width, 1, **kw)
+        ups, ch = [], width
+        for w in (w4, w2, w1):
+            ups.append(nn.Sequential(_conv_gn(ch + w, w, **kw), _conv_gn(w, w, **kw)))
+            ch = w
+        self.ups = nn.ModuleList(ups)
+        self.head = nn.Conv2d(w1, 1, 1, **kw)
+        self._register_normalisation()
+
+    def decoder_stages(self) -> list[nn.Module]:
+        """The decoder's stages in order, for a decoder adapter (``add_calibration_tokens(decoder=...)``): DPT's
+        fusion blocks and head, or the U-Net decoder's bottleneck, up stages and head."""
+        if self.config.decoder == "unet":
+            return [self.bottleneck, *self.ups, self.head]
+        return [*self.fusion, self.head]
 
     def calibration_token_blocks(self) -> BlockSpec:
         """Where calibration tokens go (the core asks models that define this before any backend)."""
@@ -254,6 +289,12 @@ class SandboxDepthModel(nn.Module):
             if i in self.config.taps:
                 # Only the first n tokens are patches; anything appended after them is dropped.
                 taps.extend([x[:, :n]] * self.config.taps.count(i))
+        if self.config.decoder == "unet":
+            y = self.bottleneck(torch.cat([norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)
+                                           for tok, norm in zip(taps, self.tap_norms)], 1))
+            for up, skip in zip(self.ups, reversed(fine)):  # strides 4, 2, 1
+                y = up(torch.cat([_resized(y, skip), skip], 1))
+            return F.softplus(self.head(y)[:, 0])  # the stride-1 map has the image's size
         maps = []
         for k, (tok, norm) in enumerate(zip(taps, self.tap_norms)):
             spatial = norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)  # (B, C, gh, gw)
