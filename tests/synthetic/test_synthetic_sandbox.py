@@ -215,3 +215,26 @@ def test_unet_decoder_bad_options_raise(options, match):
     with pytest.raises(ValueError, match=match):
         SandboxDepthModel(SandboxConfig(**{**UNET.to_dict(), **options}))
     assert SandboxConfig.from_dict({"stem": "hybrid"}).decoder == "dpt"  # files written before the option load as DPT
+
+
+@pytest.mark.parametrize("config", [TINY, HYBRID, UNET], ids=["patch", "hybrid", "hybrid-unet"])
+def test_every_decoder_stage_an_adapter_modulates_reaches_the_output(config):
+    import tokenadapt as ta
+    from tokenadapt.decoder import stage_channels
+
+    model = SandboxDepthModel(config).eval()
+    stages = model.decoder_stages()
+    x = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        base = model(x)
+        tokens = ta.add_calibration_tokens(model, m=2, decoder=stages, decoder_kind="affine", with_tokens=False)
+        (affine,) = tokens.parameters_of(tokens.active)
+        assert torch.equal(model(x), base)  # identity at init
+        start = 0
+        for k, stage in enumerate(stages):  # a shift on one stage alone (the head too) moves the prediction
+            width = stage_channels(stage)
+            affine[1, start:start + width] = 0.5
+            assert not torch.equal(model(x), base), f"the adapter on stage {k} ({type(stage).__name__}) is bypassed"
+            affine[1, start:start + width] = 0.0
+            start += width
+        assert start == affine.shape[1] and torch.equal(model(x), base)

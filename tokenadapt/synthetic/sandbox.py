@@ -116,6 +116,18 @@ class _ConvStem(nn.Module):
         return self.proj(x), fine
 
 
+class _Head(nn.Sequential):
+    """The DPT head ``conv, upsample, conv, ReLU, 1x1``; with ``skip`` (the hybrid's full-resolution map, already
+    projected to the third layer's width), added before the ReLU. One module called once, so a decoder adapter on
+    the head sees every forward (a slice of it would bypass the adapter)."""
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:  # type: ignore[override]
+        if skip is None:
+            return super().forward(x)
+        x = self[2](self[1](self[0](x)))
+        return self[4](self[3](x + _resized(skip, x)))
+
+
 def _conv_gn(cin: int, cout: int, stride: int = 1, **kw: Any) -> nn.Sequential:
     """3x3 convolution, GroupNorm (8 groups, or fewer for narrow maps), ReLU."""
     groups = max(g for g in (8, 4, 2, 1) if cout % g == 0)
@@ -221,7 +233,7 @@ class SandboxDepthModel(nn.Module):
         )
         self.project = nn.ModuleList([nn.Conv2d(w, f, 3, padding=1, bias=False, **kw) for w in widths])
         self.fusion = nn.ModuleList([_Fusion(f) for _ in range(4)])
-        self.head = nn.Sequential(
+        self.head = _Head(
             nn.Conv2d(f, f // 2, 3, padding=1, **kw),
             nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
             nn.Conv2d(f // 2, 32, 3, padding=1, **kw),
@@ -308,8 +320,7 @@ class SandboxDepthModel(nn.Module):
             y = self.fusion[k](y, maps[k], sizes[k - 1] if k > 0 else sizes[4])
         if hybrid:
             y = y + _resized(self.hybrid_skips[1](fine[1]), y)
-            y = self.head[:3](y)  # (B, 32, stride 1)
-            y = self.head[3:](y + _resized(self.hybrid_skips[2](fine[0]), y))
+            y = self.head(y, self.hybrid_skips[2](fine[0]))  # (B, 1, stride 1)
         else:
             if fine is not None:
                 y = y + _resized(self.stem_skip(fine), y)
