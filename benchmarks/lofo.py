@@ -6,7 +6,8 @@
 
 For each family F it trains ``scripts/train_sandbox.py --hold-out F --out OUT/lofo_F.safetensors``
 plus the arguments after ``--`` (skipped when that file exists: the runs are cached, and a run
-interrupted half-way leaves no file, because the trainer writes atomically), ``--jobs`` of them
+interrupted half-way leaves no file, because the trainer writes atomically; with
+``--snapshot-every N --resume`` among them, such a run goes on from its last snapshot), ``--jobs`` of them
 at a time with one thread each. Then it scores each model on renders of the family it never saw,
 exactly as ``benchmarks/zero_shot.py`` does (ray-distance AbsRel / delta1 after alignment on
 inverse ray distance, against the two image-independent priors fitted on the truth), and with

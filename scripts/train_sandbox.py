@@ -2,6 +2,7 @@
 
     python scripts/train_sandbox.py            # the shipped recipe (36 min on one shared CPU core)
     python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
+    python scripts/train_sandbox.py ... --snapshot-every 2000 --resume   # go on from the last snapshot, exactly
 
 The recipe is ``tokenadapt_lab.sandbox_train.SandboxTrainConfig``; with the defaults and ``--threads 1``
 this reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
@@ -20,7 +21,7 @@ import torch
 from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
-from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, SandboxTrainConfig, train_sandbox
+from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, SandboxTrainConfig, resume_point, train_sandbox
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
                              "raydist (what zero_shot.py compares; a lab model the recipe's z-depth teachers do not take)")
     parser.add_argument("--snapshot-every", type=int, default=0, metavar="STEPS",
                         help="also write the model every STEPS steps, beside --out as NAME.stepN.safetensors (default: never)")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on from OUT's checkpoint (NAME.resume.safetensors, written at every snapshot) exactly as "
+                             "if the run had never stopped; without one, start at step 0")
     parser.add_argument("--device", default="cpu", help="train there, e.g. cuda (default %(default)s)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: a second thread is slower when the machine is shared)")
@@ -126,9 +130,14 @@ def main(argv: list[str] | None = None) -> int:
                               batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,
                               augment=AugmentConfig() if args.augment else None, precision=args.precision, target=args.target)
+    if args.resume:
+        try:
+            resume_point(cfg, args.out)  # a checkpoint of another recipe is refused before anything renders
+        except ValueError as err:
+            parser.error(f"--resume: {err}")
     t0 = time.time()
     _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device,
-                                 snapshot_every=args.snapshot_every)
+                                 snapshot_every=args.snapshot_every, resume=args.resume)
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
           f"delta1 {summary['val_delta1']:.3f}")
     return 0

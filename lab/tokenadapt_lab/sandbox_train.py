@@ -9,6 +9,7 @@ machine and library versions.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable
@@ -18,12 +19,14 @@ from typing import Any
 
 import torch
 
+from tokenadapt._atomic import atomic_write
 from tokenadapt.recipe import mean_scores, score_batch
 from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, normalized_disparity, ssi_loss
 from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["PRECISIONS", "TARGETS", "SandboxTrainConfig", "fit", "snapshot_path", "train_sandbox", "training_set"]
+__all__ = ["PRECISIONS", "TARGETS", "FitState", "SandboxTrainConfig", "checkpoint_path", "fit", "load_checkpoint",
+           "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
@@ -67,6 +70,17 @@ class SandboxTrainConfig:
         return dataclasses.asdict(self)
 
 
+@dataclass
+class FitState:
+    """Where ``fit`` stands after ``step`` steps: with the model's weights, all it needs to go on bit for bit."""
+
+    step: int
+    running: float  # the running loss
+    optimizer: dict[str, Any]  # ``torch.optim.AdamW.state_dict()``
+    generator: torch.Tensor  # the batch generator's state (``torch.Generator.get_state()``)
+    seconds: float = 0.0  # wall time of the run so far, rendering included
+
+
 TRAIN_SEED, VAL_SEED = 1000, 2000  # dataset seeds of the training and validation renders, plus the recipe's seed
 
 
@@ -95,6 +109,7 @@ def train_sandbox(
     out: str | Path | None = None,
     device: str | torch.device = "cpu",
     snapshot_every: int = 0,
+    resume: bool = False,
 ) -> tuple[SandboxDepthModel, dict[str, Any]]:
     """Train a sandbox model from scratch with recipe ``cfg`` and save it (atomically).
 
@@ -110,7 +125,12 @@ def train_sandbox(
         snapshot_every: also write the model after every this many steps (0: never), beside ``out`` as
             ``NAME.stepN.safetensors`` with the same metadata plus ``snapshot_step``: a long run keeps what it
             learned if stopped, and one run shows the scores along its schedule (mid-schedule weights are not
-            those of a shorter run: the learning rate has not decayed yet).
+            those of a shorter run: the learning rate has not decayed yet). Each snapshot also replaces the run's
+            checkpoint ``NAME.resume.safetensors`` (``checkpoint_path``: full-precision weights, optimiser and batch
+            generator), which is removed once ``out`` is written.
+        resume: go on from ``checkpoint_path(out)`` when it exists (else start at step 0, and say so): the
+            training set is rendered again, and the run continues exactly as if it had never stopped. The
+            checkpoint must come from the same recipe ``cfg``; a different one is refused before anything runs.
 
     Returns:
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
@@ -120,8 +140,15 @@ def train_sandbox(
     if snapshot_every < 0:
         raise ValueError(f"snapshot_every={snapshot_every}; expected 0 (no snapshots) or a positive step count")
     path = Path(out if out is not None else default_weights_path())
+    ckpt = checkpoint_path(path)
+    found = resume_point(cfg, path) if resume else None
+    weights, start = found if found is not None else ({}, None)
+    if start is not None:
+        log(f"resuming {ckpt} at step {start.step} of {cfg.steps}")
+    elif resume:
+        log(f"no checkpoint at {ckpt}; starting at step 0")
     torch.manual_seed(cfg.seed)
-    t0 = time.time()
+    t0 = time.time() - (start.seconds if start is not None else 0.0)
     train = training_set(cfg).stack(progress=progress)
     val = training_set(cfg, "val").stack()
     log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
@@ -138,14 +165,91 @@ def train_sandbox(
         written = save_sandbox_model(model, snapshot_path(path, step), extra={**summary_of(model, None), "snapshot_step": step})
         log(f"wrote snapshot {written}")
 
+    def checkpoint(model: torch.nn.Module, state: FitState) -> None:
+        state.seconds = time.time() - t0
+        save_checkpoint(ckpt, model, state, cfg)
+
     model = SandboxDepthModel(cfg.model).to(device)
-    running = fit(model, train, val, cfg, log, device, snapshot_every, snapshot)
+    if start is not None:
+        model.load_state_dict(weights)
+    running = fit(model, train, val, cfg, log, device, snapshot_every, snapshot, checkpoint=checkpoint, resume=start)
     model.eval()
     summary = summary_of(model, running)
     model = model.cpu()
     path = save_sandbox_model(model, path, extra=summary)
     log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    if ckpt.is_file():
+        ckpt.unlink()  # the run is complete: its checkpoint (3x the model's size) has served
     return model, summary
+
+
+def resume_point(cfg: SandboxTrainConfig, out: str | Path) -> tuple[dict[str, torch.Tensor], FitState] | None:
+    """The weights and ``FitState`` to resume recipe ``cfg`` writing ``out`` from; ``None`` without a checkpoint.
+
+    Raises:
+        ValueError: the checkpoint was written by another recipe (the message names the options that differ),
+            or it is not a checkpoint.
+    """
+    ckpt = checkpoint_path(out)
+    if not ckpt.is_file():
+        return None
+    saved_recipe, weights, state = load_checkpoint(ckpt)
+    ours = json.loads(json.dumps(cfg.to_dict()))
+    if saved_recipe != ours:
+        diff = {k: (saved_recipe.get(k), ours.get(k)) for k in sorted(set(saved_recipe) | set(ours))
+                if saved_recipe.get(k) != ours.get(k)}
+        raise ValueError(f"resume: {ckpt} was written by another recipe, {diff} (saved, now); resume with the "
+                         "options it started with, or write to another out")
+    return weights, state
+
+
+def checkpoint_path(out: str | Path) -> Path:
+    """The checkpoint ``train_sandbox(out=out, snapshot_every=...)`` keeps while it runs: ``NAME.resume.safetensors``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.resume{out.suffix}")
+
+
+CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
+
+
+def save_checkpoint(path: str | Path, model: torch.nn.Module, state: FitState, cfg: SandboxTrainConfig) -> Path:
+    """Write ``model``'s weights (full precision) and ``state`` to a safetensors file, atomically (no pickle)."""
+    from safetensors.torch import save
+
+    tensors = {f"model.{k}": v.detach().float().contiguous().cpu() if v.is_floating_point() else v.detach().contiguous().cpu()
+               for k, v in model.state_dict().items()}
+    for index, entry in state.optimizer["state"].items():
+        for key, value in entry.items():
+            tensors[f"optimizer.{index}.{key}"] = value.detach().contiguous().cpu()
+    tensors["generator"] = state.generator.contiguous()
+    meta = {"format": CHECKPOINT_FORMAT, "recipe": json.dumps(cfg.to_dict()), "step": str(state.step),
+            "running": json.dumps(state.running), "seconds": json.dumps(state.seconds),
+            "param_groups": json.dumps(state.optimizer["param_groups"])}
+    blob = save(tensors, metadata=meta)
+    return atomic_write(path, lambda f: f.write(blob), mkdir=True)
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], FitState]:
+    """``(recipe, model state dict, FitState)`` from a ``save_checkpoint`` file; refuses any other file."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a sandbox training checkpoint (format {meta.get('format')!r}, expected "
+                         f"{CHECKPOINT_FORMAT!r}); it is written by train_sandbox(snapshot_every=...)")
+    tensors = load_file(str(path))
+    model = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
+    opt_state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            opt_state.setdefault(int(index), {})[name] = value
+    optimizer = {"state": opt_state, "param_groups": json.loads(meta["param_groups"])}
+    state = FitState(int(meta["step"]), json.loads(meta["running"]), optimizer, tensors["generator"],
+                     json.loads(meta["seconds"]))
+    return json.loads(meta["recipe"]), model, state
 
 
 def snapshot_path(out: str | Path, step: int) -> Path:
@@ -156,13 +260,16 @@ def snapshot_path(out: str | Path, step: int) -> Path:
 
 def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], cfg: SandboxTrainConfig,
         log: Callable[[str], None] = print, device: str | torch.device = "cpu", snapshot_every: int = 0,
-        snapshot: Callable[[int, torch.nn.Module], None] | None = None) -> float:
+        snapshot: Callable[[int, torch.nn.Module], None] | None = None,
+        checkpoint: Callable[[torch.nn.Module, FitState], None] | None = None, resume: FitState | None = None) -> float:
     """The recipe's optimisation of ``model`` (any module mapping images to relative disparity, already on
     ``device``) on stacked renders ``train``, scored on ``val`` every ``cfg.log_every`` steps; the running loss.
 
     ``snapshot(step, model)`` runs after every ``snapshot_every`` steps (not after the last: the caller has the
     model then), with the model in eval mode; training resumes unchanged after it (it must not alter the model).
     ``train_sandbox`` calls it on a ``SandboxDepthModel``; ``benchmarks/conv_probe.py`` on a convolutional probe.
+    ``checkpoint(model, state)`` runs at the same steps, after ``snapshot``; ``fit(..., resume=state)`` on a model
+    holding the weights it was given then goes on from there exactly (same batches, optimiser and loss).
     """
     if snapshot_every < 0 or (snapshot_every and snapshot is None):
         raise ValueError(f"snapshot_every={snapshot_every} with snapshot={snapshot!r}; expected 0, or a positive "
@@ -179,10 +286,17 @@ def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, t
         return cfg.lr * 0.5 * (1 + math.cos(math.pi * (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)))
 
     gen = torch.Generator().manual_seed(cfg.seed)
+    first, running = 0, 0.0
+    if resume is not None:
+        if not 0 < resume.step < cfg.steps:
+            raise ValueError(f"resume at step {resume.step}; expected a step in (0, {cfg.steps}) of this recipe")
+        opt.load_state_dict(resume.optimizer)
+        gen.set_state(resume.generator)
+        first, running = resume.step, resume.running
     n = train["image"].shape[0]
-    running, t_train = 0.0, time.time()
+    t_train = time.time()
     model.train()
-    for step in range(cfg.steps):
+    for step in range(first, cfg.steps):
         idx = torch.randint(n, (cfg.batch_size,), generator=gen)
         images = train["image"][idx].float() / 255
         depth, mask = train[TARGETS[cfg.target]][idx], train["valid"][idx]
@@ -213,6 +327,8 @@ def fit(model: torch.nn.Module, train: dict[str, torch.Tensor], val: dict[str, t
         if snapshot is not None and snapshot_every and (step + 1) % snapshot_every == 0 and step + 1 < cfg.steps:
             model.eval()
             snapshot(step + 1, model)
+            if checkpoint is not None:
+                checkpoint(model, FitState(step + 1, running, opt.state_dict(), gen.get_state()))
             model.train()
     return running
 

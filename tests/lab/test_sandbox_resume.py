@@ -1,0 +1,93 @@
+"""Sandbox training resumes exactly: a run stopped after a snapshot and resumed writes the same weights."""
+
+import dataclasses
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tokenadapt.synthetic.sandbox import SandboxConfig, load_sandbox_model
+from tokenadapt_lab import sandbox_train
+from tokenadapt_lab.augment import AugmentConfig
+from tokenadapt_lab.sandbox_train import SandboxTrainConfig, checkpoint_path, load_checkpoint, train_sandbox
+
+CFG = SandboxTrainConfig(train_images=8, val_images=4, steps=6, batch_size=2, warmup=2, log_every=3,
+                         augment=AugmentConfig(), families=("room", "clutter"),
+                         model=SandboxConfig(embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8))
+
+
+class Stop(Exception):
+    pass
+
+
+def _stop_after_first_checkpoint(monkeypatch):
+    real = sandbox_train.save_checkpoint
+
+    def save_then_stop(*args, **kwargs):
+        real(*args, **kwargs)
+        raise Stop  # the process dies right after its checkpoint is on disk
+
+    monkeypatch.setattr(sandbox_train, "save_checkpoint", save_then_stop)
+
+
+@pytest.mark.parametrize("cfg", [CFG, dataclasses.replace(CFG, precision="bf16", model=dataclasses.replace(
+    CFG.model, stem="hybrid", stem_widths=(8, 8, 16), decoder="unet"))], ids=["fp32-augment", "bf16-hybrid-unet"])
+def test_a_stopped_run_resumed_writes_the_weights_of_an_uninterrupted_one(tmp_path, monkeypatch, cfg):
+    whole, _ = train_sandbox(cfg, progress=False, log=lambda m: None, out=tmp_path / "a.safetensors", snapshot_every=3)
+    out = tmp_path / "b.safetensors"
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(Stop):
+            train_sandbox(cfg, progress=False, log=lambda m: None, out=out, snapshot_every=3)
+    assert checkpoint_path(out).is_file() and not out.exists()
+    recipe, weights, state = load_checkpoint(checkpoint_path(out))
+    assert state.step == 3 and weights["pos_embed"].dtype == torch.float32 and state.optimizer["state"]
+    lines = []
+    resumed, summary = train_sandbox(cfg, progress=False, log=lines.append, out=out, snapshot_every=3, resume=True)
+    assert any("resuming" in line and "step 3 of 6" in line for line in lines)
+    a, b = load_file(str(tmp_path / "a.safetensors")), load_file(str(out))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert all(torch.equal(p, q) for p, q in zip(whole.state_dict().values(), resumed.state_dict().values()))
+    assert not checkpoint_path(out).exists() and not checkpoint_path(tmp_path / "a.safetensors").exists()
+    assert summary["train_seconds"] > 0
+
+
+def test_a_checkpoint_of_another_recipe_is_refused_and_left_as_it_was(tmp_path, monkeypatch, load_script):
+    out = tmp_path / "s.safetensors"
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(Stop):
+            train_sandbox(CFG, progress=False, log=lambda m: None, out=out, snapshot_every=3)
+    before = checkpoint_path(out).read_bytes()
+    with pytest.raises(ValueError, match=r"another recipe, \{'lr': \(0.0004, 0.001\)\}"):
+        train_sandbox(dataclasses.replace(CFG, lr=1e-3), progress=False, log=lambda m: None, out=out, resume=True)
+    assert checkpoint_path(out).read_bytes() == before and not out.exists()
+    with pytest.raises(ValueError, match="not a tokenadapt sandbox model"):
+        load_sandbox_model(checkpoint_path(out))  # a checkpoint is not a model file, and says so
+
+
+def test_the_script_refuses_another_recipes_checkpoint_without_a_traceback(tmp_path, monkeypatch, capsys, load_script):
+    out = tmp_path / "s.safetensors"
+    argv = ["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
+            "--snapshot-every", "2", "--out", str(out)]
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(Stop):
+            load_script("train_sandbox").main(argv)
+    with pytest.raises(SystemExit) as info:
+        load_script("train_sandbox").main([*argv, "--lr", "1e-3", "--resume"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2
+    assert "another recipe" in err and "'lr'" in err and not out.exists()
+    assert load_script("train_sandbox").main([*argv, "--resume"]) == 0  # the same options go on
+    assert out.is_file() and not checkpoint_path(out).exists()
+    assert "resuming" in capsys.readouterr().out
+
+
+def test_resume_without_a_checkpoint_starts_at_step_zero_and_a_model_file_is_no_checkpoint(tmp_path):
+    lines = []
+    train_sandbox(dataclasses.replace(CFG, steps=2), progress=False, log=lines.append, out=tmp_path / "s.safetensors",
+                  resume=True)
+    assert any("no checkpoint" in line and "starting at step 0" in line for line in lines)
+    with pytest.raises(ValueError, match="not a sandbox training checkpoint"):
+        load_checkpoint(tmp_path / "s.safetensors")
