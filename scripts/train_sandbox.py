@@ -50,8 +50,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="patch projection (ViT, the shipped model's), a convolutional stem that also feeds the "
                              "decoder's finest stage, or 'hybrid': a convolutional encoder at strides 1, 2, 4 whose maps "
                              "feed the decoder stages of those strides (DPT-Hybrid with U-Net skips; patch size 8)")
-    parser.add_argument("--stem-widths", type=int, nargs=3, default=None, metavar=("W1", "W2", "W4"),
-                        help="--stem hybrid: channels of its stride-1, -2 and -4 stages (default: 24 48 96)")
+    parser.add_argument("--stem-widths", type=int, nargs="+", default=None, metavar="W",
+                        help="--stem hybrid: channels of its stages at strides 1, 2, 4 (default: 24 48 96), and 8 with "
+                             "--patch-size 16")
     parser.add_argument("--decoder", choices=("dpt", "unet"), default=None,
                         help="DPT's fusion decoder (the shipped model's), or 'unet': with --stem hybrid, a U-Net up path "
                              "over the encoder's stride-4, -2, -1 maps (TransUNet's layout)")
@@ -77,9 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.patch_size is not None and (args.patch_size < 1 or defaults.model.img_size % args.patch_size):
         parser.error(f"--patch-size {args.patch_size}; expected a divisor of the {defaults.model.img_size}-pixel "
                      "training images (e.g. 4 or 8)")
-    if args.stem == "hybrid" and (args.patch_size or defaults.model.patch_size) != 8:
+    if args.stem == "hybrid" and (args.patch_size or defaults.model.patch_size) not in (
+            (8, 16) if args.decoder == "unet" else (8,)):
         parser.error(f"--stem hybrid with --patch-size {args.patch_size}; its encoder has stages at strides 1, 2 and 4 "
-                     "before stride-8 tokens, so use --patch-size 8 (the default)")
+                     "before stride-8 tokens, so use --patch-size 8 (the default), or 16 with --decoder unet")
     for name in ("steps", "train_images", "batch_size", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}; expected a positive integer")
@@ -122,10 +124,11 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))} with --stem {model.stem}; the widths "
                          "are the hybrid encoder's, so add --stem hybrid")
         model = dataclasses.replace(model, stem_widths=tuple(args.stem_widths))
-        try:
-            SandboxDepthModel(model)  # its own check of the widths, before anything is rendered
-        except ValueError as err:
-            parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))}: {err}")
+    try:
+        SandboxDepthModel(model)  # the model's own check of the architecture, before anything is rendered
+    except ValueError as err:
+        flag = f"--stem-widths {' '.join(map(str, args.stem_widths))}: " if args.stem_widths else ""
+        parser.error(f"{flag}{err}")
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,

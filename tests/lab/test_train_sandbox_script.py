@@ -31,6 +31,8 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--stem", "hybrid", "--stem-widths", "16", "0", "64"], "--stem-widths 16 0 64: stem='hybrid'"),
     (["--precision", "fp16"], "invalid choice: 'fp16'"),
     (["--decoder", "unet"], "--decoder unet with --stem patch"),
+    (["--stem", "hybrid", "--patch-size", "16"], "or 16 with --decoder unet"),
+    (["--stem", "hybrid", "--decoder", "unet", "--patch-size", "16"], "16 with four"),
     (["--lr", "0"], "--lr 0.0; expected a learning rate"),
     (["--warmup", "-5"], "--warmup -5; expected 0 or more"),
 ])

@@ -96,6 +96,7 @@ CONV = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1
 HYBRID = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0, 1, 2, 3), features=16, stem="hybrid",
                        stem_widths=(8, 12, 16))
 UNET = SandboxConfig(**{**HYBRID.to_dict(), "decoder": "unet"})
+UNET16 = SandboxConfig(**{**UNET.to_dict(), "patch_size": 16, "stem_widths": (8, 8, 12, 16)})  # stride-16 tokens
 
 
 @pytest.mark.parametrize("patch", [4, 8, 16])
@@ -111,7 +112,7 @@ def test_conv_stem_shapes_and_its_decoder_skip(patch):
         assert not torch.equal(model(x), out)  # the stride-2 stem map reaches the decoder
 
 
-@pytest.mark.parametrize("config", [CONV, HYBRID, UNET], ids=["conv", "hybrid", "hybrid-unet"])
+@pytest.mark.parametrize("config", [CONV, HYBRID, UNET, UNET16], ids=["conv", "hybrid", "hybrid-unet", "hybrid-unet-16"])
 def test_conv_and_hybrid_stems_tokens_off_bit_exact_and_round_trip(tmp_path, config):
     import tokenadapt as ta
 
@@ -164,20 +165,22 @@ def test_hybrid_stem_bad_options_raise(options, match):
         SandboxDepthModel(SandboxConfig(**{**HYBRID.to_dict(), **options}))
 
 
-def test_unet_decoder_shapes_and_every_encoder_map_and_tap_reaches_the_output():
-    model = SandboxDepthModel(UNET).eval()
+@pytest.mark.parametrize("config", [UNET, UNET16], ids=["p8", "p16"])
+def test_unet_decoder_shapes_and_every_encoder_map_and_tap_reaches_the_output(config):
+    model = SandboxDepthModel(config).eval()
     assert not hasattr(model, "fusion") and not hasattr(model, "hybrid_skips")  # no DPT decoder alongside
-    x = torch.rand(2, 3, 40, 56)
+    assert len(model.ups) == len(config.stem_widths) and model.pos_embed.shape[1] == (32 // config.patch_size) ** 2
+    x = torch.rand(2, 3, 48, 64)
     with torch.no_grad():
         out = model(x)
-        assert out.shape == (2, 40, 56) and bool((out >= 0).all()) and bool(torch.isfinite(out).all())
-        for k, up in enumerate(model.ups):  # strides 4, 2, 1: the channels after the up-sampled ones are the skip's
+        assert out.shape == (2, 48, 64) and bool((out >= 0).all()) and bool(torch.isfinite(out).all())
+        for k, up in enumerate(model.ups):  # strides p/2 ... 1: the channels after the up-sampled ones are the skip's
             conv = up[0][0]
             saved = conv.weight.clone()
-            conv.weight[:, conv.in_channels - UNET.stem_widths[2 - k]:] = 0
-            assert not torch.equal(model(x), out), f"the stride-{4 >> k} encoder map does not reach the output"
+            conv.weight[:, conv.in_channels - config.stem_widths[-1 - k]:] = 0
+            assert not torch.equal(model(x), out), f"the encoder map of up stage {k} does not reach the output"
             conv.weight.copy_(saved)
-        per_tap = UNET.embed_dim
+        per_tap = config.embed_dim
         for t in range(4):  # each tap's block output is read
             saved = model.bottleneck.weight.clone()
             model.bottleneck.weight[:, t * per_tap:(t + 1) * per_tap] = 0
@@ -210,14 +213,17 @@ def test_unet_decoder_takes_a_decoder_adapter_switched_with_its_tokens():
 
 @pytest.mark.parametrize("options, match", [({"decoder": "fpn"}, "decoder='fpn'"),
                                             ({"decoder": "unet", "stem": "patch"}, "stem='patch'"),
-                                            ({"decoder": "unet", "stem": "conv"}, "decoder='unet' with stem='hybrid'")])
+                                            ({"decoder": "unet", "stem": "conv"}, "decoder='unet' with stem='hybrid'"),
+                                            ({"patch_size": 16}, "16 with four"),
+                                            ({"patch_size": 4, "stem_widths": (8, 8)}, "patch_size=4"),
+                                            ({"stem_widths": (8, 0, 16)}, "three positive widths")])
 def test_unet_decoder_bad_options_raise(options, match):
     with pytest.raises(ValueError, match=match):
         SandboxDepthModel(SandboxConfig(**{**UNET.to_dict(), **options}))
     assert SandboxConfig.from_dict({"stem": "hybrid"}).decoder == "dpt"  # files written before the option load as DPT
 
 
-@pytest.mark.parametrize("config", [TINY, HYBRID, UNET], ids=["patch", "hybrid", "hybrid-unet"])
+@pytest.mark.parametrize("config", [TINY, HYBRID, UNET, UNET16], ids=["patch", "hybrid", "hybrid-unet", "hybrid-unet-16"])
 def test_every_decoder_stage_an_adapter_modulates_reaches_the_output(config):
     import tokenadapt as ta
     from tokenadapt.decoder import stage_channels

@@ -50,11 +50,12 @@ class SandboxConfig:
     # stride-2 convolutions down to p) whose stride-1, -2 and -4 maps feed the decoder stages of those
     # strides (DPT-Hybrid's ResNet stages, with U-Net skips down to full resolution); p must be 8.
     stem: str = "patch"
-    stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2 and -4 stages' widths
+    stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2, -4 (and -8) stages' widths
     # "dpt": DPT's reassemble + fusion decoder. "unet" (stem="hybrid" only): the four taps, layer-normed and
-    # concatenated, 1x1 to the stride-8 width, then a U-Net up path (bilinear up, concatenate the encoder's
-    # stride-4, -2, -1 map, two conv + GroupNorm + ReLU) and a 1x1 head: TransUNet's layout, the decoder of
-    # ``tokenadapt_lab.probes.ConvUNetProbe`` with the ViT in place of its two coarsest levels.
+    # concatenated, 1x1 to twice the last stage's width, then a U-Net up path (bilinear up, concatenate the
+    # encoder's map of each stride p/2 ... 1, two conv + GroupNorm + ReLU) and a 1x1 head: TransUNet's layout,
+    # ``tokenadapt_lab.probes.ConvUNetProbe`` with the ViT in place of its coarsest levels. With patch_size=16
+    # (four stem widths) the ViT sees stride-16 tokens, as in DPT-Hybrid and TransUNet.
     decoder: str = "dpt"
 
     def to_dict(self) -> dict[str, Any]:
@@ -187,10 +188,17 @@ class SandboxDepthModel(nn.Module):
         if cfg.stem not in ("patch", "conv", "hybrid"):
             raise ValueError(f"stem={cfg.stem!r}; use 'patch' (a ViT's patch projection), 'conv' (a convolutional "
                              "stem) or 'hybrid' (a convolutional encoder with skips to the decoder)")
-        if cfg.stem == "hybrid" and (cfg.patch_size != 8 or len(cfg.stem_widths) != 3 or min(cfg.stem_widths) < 1):
+        if cfg.stem == "hybrid" and cfg.decoder != "unet" and (cfg.patch_size != 8 or len(cfg.stem_widths) != 3
+                                                               or min(cfg.stem_widths) < 1):
             raise ValueError(f"stem='hybrid' with patch_size={cfg.patch_size} and stem_widths={cfg.stem_widths}: its "
                              "encoder has stages at strides 1, 2 and 4 before the stride-8 tokens, so use patch_size=8 "
-                             "and three positive widths (e.g. (24, 48, 96))")
+                             "and three positive widths (e.g. (24, 48, 96)); decoder='unet' also takes patch_size=16")
+        if cfg.stem == "hybrid" and cfg.decoder == "unet" and (
+                cfg.patch_size not in (8, 16) or 2 ** len(cfg.stem_widths) != cfg.patch_size or min(cfg.stem_widths) < 1):
+            raise ValueError(f"stem='hybrid', decoder='unet' with patch_size={cfg.patch_size} and stem_widths="
+                             f"{cfg.stem_widths}: the encoder has one stage per stride 1, 2, ... p/2 before the stride-p "
+                             "tokens, so use patch_size=8 with three positive widths (e.g. (24, 48, 96)) or 16 with four "
+                             "(e.g. (24, 48, 96, 192))")
         if cfg.decoder not in ("dpt", "unet") or (cfg.decoder == "unet" and cfg.stem != "hybrid"):
             raise ValueError(f"decoder={cfg.decoder!r} with stem={cfg.stem!r}; use decoder='dpt' (any stem), or "
                              "decoder='unet' with stem='hybrid' (its up path concatenates the hybrid encoder's maps)")
@@ -247,15 +255,14 @@ class SandboxDepthModel(nn.Module):
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
 
     def _build_unet_decoder(self, cfg: SandboxConfig, **kw: Any) -> None:
-        w1, w2, w4 = cfg.stem_widths
-        width = 2 * w4  # the hybrid encoder's stride-8 width
+        width = 2 * cfg.stem_widths[-1]  # the hybrid encoder's width at the tokens' stride
         self.bottleneck = nn.Conv2d(4 * cfg.embed_dim, width, 1, **kw)
         ups, ch = [], width
-        for w in (w4, w2, w1):
+        for w in reversed(cfg.stem_widths):
             ups.append(nn.Sequential(_conv_gn(ch + w, w, **kw), _conv_gn(w, w, **kw)))
             ch = w
         self.ups = nn.ModuleList(ups)
-        self.head = nn.Conv2d(w1, 1, 1, **kw)
+        self.head = nn.Conv2d(cfg.stem_widths[0], 1, 1, **kw)
         self._register_normalisation()
 
     def decoder_stages(self) -> list[nn.Module]:
@@ -304,7 +311,7 @@ class SandboxDepthModel(nn.Module):
         if self.config.decoder == "unet":
             y = self.bottleneck(torch.cat([norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)
                                            for tok, norm in zip(taps, self.tap_norms)], 1))
-            for up, skip in zip(self.ups, reversed(fine)):  # strides 4, 2, 1
+            for up, skip in zip(self.ups, reversed(fine)):  # strides p/2, ..., 2, 1
                 y = up(torch.cat([_resized(y, skip), skip], 1))
             return F.softplus(self.head(y)[:, 0])  # the stride-1 map has the image's size
         maps = []
