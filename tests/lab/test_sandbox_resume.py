@@ -41,7 +41,8 @@ def test_a_stopped_run_resumed_writes_the_weights_of_an_uninterrupted_one(tmp_pa
             train_sandbox(cfg, progress=False, log=lambda m: None, out=out, snapshot_every=3)
     assert checkpoint_path(out).is_file() and not out.exists()
     recipe, weights, state = load_checkpoint(checkpoint_path(out))
-    assert state.step == 3 and weights["pos_embed"].dtype == torch.float32 and state.optimizer["state"]
+    assert state.step == 3 and recipe["steps"] == 6 and weights["pos_embed"].dtype == torch.float32
+    assert state.optimizer["state"]
     lines = []
     resumed, summary = train_sandbox(cfg, progress=False, log=lines.append, out=out, snapshot_every=3, resume=True)
     assert any("resuming" in line and "step 3 of 6" in line for line in lines)
