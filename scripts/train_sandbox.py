@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--decoder", choices=("dpt", "unet"), default=None,
                         help="DPT's fusion decoder (the shipped model's), or 'unet': with --stem hybrid, a U-Net up path "
                              "over the encoder's stride-4, -2, -1 maps (TransUNet's layout)")
+    parser.add_argument("--no-pos-embed", action="store_true",
+                        help="no learned position embedding (--stem conv or hybrid: position comes from the stem's padding)")
     parser.add_argument("--augment", action="store_true",
                         help="photometric jitter (exposure, contrast, gamma, white balance, channel order, gray, blur, "
                              "noise) and zoom crops, tokenadapt_lab.augment.AugmentConfig()")
@@ -119,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--decoder unet with --stem {model.stem}; its up path concatenates the hybrid encoder's "
                          "maps, so add --stem hybrid")
         model = dataclasses.replace(model, decoder=args.decoder)
+    if args.no_pos_embed:
+        model = dataclasses.replace(model, pos_embed=False)
     if args.stem_widths:
         if model.stem != "hybrid":
             parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))} with --stem {model.stem}; the widths "

@@ -31,6 +31,7 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--stem", "hybrid", "--stem-widths", "16", "0", "64"], "--stem-widths 16 0 64: stem='hybrid'"),
     (["--precision", "fp16"], "invalid choice: 'fp16'"),
     (["--decoder", "unet"], "--decoder unet with --stem patch"),
+    (["--no-pos-embed"], "pos_embed=False with stem='patch'"),
     (["--stem", "hybrid", "--patch-size", "16"], "or 16 with --decoder unet"),
     (["--stem", "hybrid", "--decoder", "unet", "--patch-size", "16"], "16 with four"),
     (["--lr", "0"], "--lr 0.0; expected a learning rate"),
@@ -51,13 +52,14 @@ def test_hybrid_stem_is_recorded_and_its_training_set_re_renders_item_by_item(tm
     out = tmp_path / "h.safetensors"
     assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
                                               "--heads", "2", "--features", "8", "--stem", "hybrid",
-                                              "--stem-widths", "8", "16", "24", "--decoder", "unet", "--lr", "1e-3",
+                                              "--stem-widths", "8", "16", "24", "--decoder", "unet", "--lr", "1e-3", "--no-pos-embed",
                                               "--warmup", "0", "--families",
                                               "room", "clutter", "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
         meta = fh.metadata()
     config = json.loads(meta["config"])
     assert config["stem"] == "hybrid" and config["stem_widths"] == [8, 16, 24] and config["decoder"] == "unet"
+    assert config["pos_embed"] is False
     recipe = json.loads(meta["extra"])["recipe"]
     assert (recipe["lr"], recipe["warmup"]) == (1e-3, 0)
     train, val = training_set(recipe), training_set(recipe, "val")

@@ -244,3 +244,23 @@ def test_every_decoder_stage_an_adapter_modulates_reaches_the_output(config):
             affine[1, start:start + width] = 0.0
             start += width
         assert start == affine.shape[1] and torch.equal(model(x), base)
+
+
+def test_without_a_position_embedding_the_hybrid_has_no_such_weight_and_round_trips(tmp_path):
+    import tokenadapt as ta
+
+    config = SandboxConfig(**{**UNET16.to_dict(), "pos_embed": False})
+    model = SandboxDepthModel(config).eval()
+    assert model.pos_embed is None and not any("pos_embed" in k for k in model.state_dict())
+    x = torch.rand(2, 3, 32, 48)
+    with torch.no_grad():
+        base = model(x)
+        assert base.shape == (2, 32, 48) and bool(torch.isfinite(base).all())
+        tokens = ta.add_calibration_tokens(model, m=2)
+        with tokens.disabled():
+            assert torch.equal(model(x), base)
+    tokens.remove()
+    loaded = load_sandbox_model(save_sandbox_model(model, tmp_path / "nopos.safetensors"))
+    assert loaded.config == config and loaded.pos_embed is None
+    with pytest.raises(ValueError, match="pos_embed=False with stem='patch'"):
+        SandboxDepthModel(SandboxConfig(pos_embed=False))

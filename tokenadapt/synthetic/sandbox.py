@@ -57,6 +57,9 @@ class SandboxConfig:
     # ``tokenadapt_lab.probes.ConvUNetProbe`` with the ViT in place of its coarsest levels. With patch_size=16
     # (four stem widths) the ViT sees stride-16 tokens, as in DPT-Hybrid and TransUNet.
     decoder: str = "dpt"
+    # False: no learned position embedding; the tokens know where they are only through the convolutional stem's
+    # zero padding (stem "conv" or "hybrid"; a patch-projection ViT would not know at all, so it is refused).
+    pos_embed: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -202,6 +205,9 @@ class SandboxDepthModel(nn.Module):
         if cfg.decoder not in ("dpt", "unet") or (cfg.decoder == "unet" and cfg.stem != "hybrid"):
             raise ValueError(f"decoder={cfg.decoder!r} with stem={cfg.stem!r}; use decoder='dpt' (any stem), or "
                              "decoder='unet' with stem='hybrid' (its up path concatenates the hybrid encoder's maps)")
+        if not cfg.pos_embed and cfg.stem == "patch":
+            raise ValueError("pos_embed=False with stem='patch': patch projections carry no position, so the ViT "
+                             "could not tell where a patch is; use stem='conv' or 'hybrid', or keep pos_embed=True")
         if cfg.stem == "conv" and (cfg.patch_size < 2 or cfg.patch_size & (cfg.patch_size - 1)):
             raise ValueError(f"patch_size={cfg.patch_size} with stem='conv': the stem halves the image log2(p) times, "
                              "so p must be a power of two >= 2 (e.g. 8)")
@@ -222,7 +228,10 @@ class SandboxDepthModel(nn.Module):
             # stride 4 joins the finest tap, stride 2 the fused map, stride 1 the head's full-resolution stage
             self.hybrid_skips = nn.ModuleList([nn.Conv2d(w4, f, 3, padding=1, **kw), nn.Conv2d(w2, f, 3, padding=1, **kw),
                                                nn.Conv2d(w1, 32, 3, padding=1, **kw)])
-        self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, c, **kw) * 0.02)
+        if cfg.pos_embed:
+            self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, c, **kw) * 0.02)
+        else:
+            self.register_parameter("pos_embed", None)
         self.blocks = nn.ModuleList(
             [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
         )
@@ -300,7 +309,9 @@ class SandboxDepthModel(nn.Module):
             raise ValueError(f"image size {h}x{w} is not a multiple of patch_size={p}; crop or resize it")
         gh, gw = h // p, w // p
         x, fine = self._embed((images - self.mean) / self.std)  # (B, C, gh, gw); stem maps (conv, hybrid) or None
-        x = x.flatten(2).transpose(1, 2) + self._pos_embed(gh, gw)  # (B, N, C)
+        x = x.flatten(2).transpose(1, 2)  # (B, N, C)
+        if self.pos_embed is not None:
+            x = x + self._pos_embed(gh, gw)
         n = x.shape[1]
         taps = []
         for i, blk in enumerate(self.blocks):
