@@ -48,7 +48,8 @@ class SandboxConfig:
     # finest stage, as DPT-Hybrid's ResNet stem does; a frozen encoder under tokens either way.
     # "hybrid": a convolutional encoder (two 3x3 conv + GroupNorm + ReLU per stage at strides 1, 2, 4, then
     # stride-2 convolutions down to p) whose stride-1, -2 and -4 maps feed the decoder stages of those
-    # strides (DPT-Hybrid's ResNet stages, with U-Net skips down to full resolution); p must be 8.
+    # strides (DPT-Hybrid's ResNet stages, with U-Net skips down to full resolution); p must be 8 (or 16 with
+    # decoder="unet" and a fourth, stride-8 stage).
     stem: str = "patch"
     stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2, -4 (and -8) stages' widths
     # "dpt": DPT's reassemble + fusion decoder. "unet" (stem="hybrid" only): the four taps, layer-normed and
@@ -140,10 +141,10 @@ def _conv_gn(cin: int, cout: int, stride: int = 1, **kw: Any) -> nn.Sequential:
 
 
 class _HybridStem(nn.Module):
-    """Convolutional encoder: stages at strides 1, 2, 4 (two ``_conv_gn`` each, the first strided), a stride-2
-    ``_conv_gn`` to stride 8, then 1x1 to ``c``.
+    """Convolutional encoder: one stage per width at strides 1, 2, 4 (, 8) (two ``_conv_gn`` each, the first
+    strided), a stride-2 ``_conv_gn`` to the tokens' stride ``p = 2 ** len(widths)``, then 1x1 to ``c``.
 
-    Returns the patch map ``(B, c, H / 8, W / 8)`` and the stride-1, -2 and -4 maps for the decoder.
+    Returns the patch map ``(B, c, H / p, W / p)`` and the stages' maps, finest first, for the decoder.
     """
 
     def __init__(self, c: int, widths: tuple[int, ...], **kw: Any) -> None:
