@@ -19,10 +19,16 @@ from typing import Any
 
 import torch
 
-from tokenadapt._atomic import atomic_write
 from tokenadapt.recipe import mean_scores, score_batch
 from tokenadapt.recipe.loss import GRADIENT_WEIGHT, gradient_matching_loss, normalized_disparity, ssi_loss
-from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel, default_weights_path, save_sandbox_model
+from tokenadapt.synthetic.sandbox import (
+    SandboxConfig,
+    SandboxDepthModel,
+    default_weights_path,
+    load_sandbox_checkpoint,
+    save_sandbox_checkpoint,
+    save_sandbox_model,
+)
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
 __all__ = ["PRECISIONS", "TARGETS", "FitState", "SandboxTrainConfig", "checkpoint_path", "fit", "load_checkpoint",
@@ -209,46 +215,17 @@ def checkpoint_path(out: str | Path) -> Path:
     return out.with_name(f"{out.stem}.resume{out.suffix}")
 
 
-CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
-
-
 def save_checkpoint(path: str | Path, model: torch.nn.Module, state: FitState, cfg: SandboxTrainConfig) -> Path:
-    """Write ``model``'s weights (full precision) and ``state`` to a safetensors file, atomically (no pickle)."""
-    from safetensors.torch import save
-
-    tensors = {f"model.{k}": v.detach().float().contiguous().cpu() if v.is_floating_point() else v.detach().contiguous().cpu()
-               for k, v in model.state_dict().items()}
-    for index, entry in state.optimizer["state"].items():
-        for key, value in entry.items():
-            tensors[f"optimizer.{index}.{key}"] = value.detach().contiguous().cpu()
-    tensors["generator"] = state.generator.contiguous()
-    meta = {"format": CHECKPOINT_FORMAT, "recipe": json.dumps(cfg.to_dict()), "step": str(state.step),
-            "running": json.dumps(state.running), "seconds": json.dumps(state.seconds),
-            "param_groups": json.dumps(state.optimizer["param_groups"])}
-    blob = save(tensors, metadata=meta)
-    return atomic_write(path, lambda f: f.write(blob), mkdir=True)
+    """Write ``model``'s weights (full precision), ``state`` and the recipe to a checkpoint, atomically (no pickle)."""
+    meta = {"recipe": json.dumps(cfg.to_dict()), "step": str(state.step), "running": json.dumps(state.running),
+            "seconds": json.dumps(state.seconds)}
+    return save_sandbox_checkpoint(path, model, state.optimizer, state.generator, meta)
 
 
 def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor], FitState]:
     """``(recipe, model state dict, FitState)`` from a ``save_checkpoint`` file; refuses any other file."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-    with safe_open(str(path), framework="pt") as fh:
-        meta = fh.metadata() or {}
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a sandbox training checkpoint (format {meta.get('format')!r}, expected "
-                         f"{CHECKPOINT_FORMAT!r}); it is written by train_sandbox(snapshot_every=...)")
-    tensors = load_file(str(path))
-    model = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
-    opt_state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        if key.startswith("optimizer."):
-            _, index, name = key.split(".", 2)
-            opt_state.setdefault(int(index), {})[name] = value
-    optimizer = {"state": opt_state, "param_groups": json.loads(meta["param_groups"])}
-    state = FitState(int(meta["step"]), json.loads(meta["running"]), optimizer, tensors["generator"],
-                     json.loads(meta["seconds"]))
+    model, optimizer, generator, meta = load_sandbox_checkpoint(path)
+    state = FitState(int(meta["step"]), json.loads(meta["running"]), optimizer, generator, json.loads(meta["seconds"]))
     return json.loads(meta["recipe"]), model, state
 
 

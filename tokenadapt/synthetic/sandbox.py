@@ -28,7 +28,8 @@ from tokenadapt._dataclass import strict_from_dict
 from tokenadapt._version import __version__
 from tokenadapt.backends.registry import BlockSpec
 
-__all__ = ["SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_model", "save_sandbox_model"]
+__all__ = ["CHECKPOINT_FORMAT", "SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_checkpoint",
+           "load_sandbox_model", "save_sandbox_checkpoint", "save_sandbox_model"]
 
 
 @dataclass(frozen=True)
@@ -413,3 +414,49 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
     state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
     model.load_state_dict(state)
     return model.to(device).eval()
+
+
+CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
+
+
+def save_sandbox_checkpoint(path: str | Path, model: nn.Module, optimizer: dict[str, Any], generator: torch.Tensor,
+                            meta: dict[str, str]) -> Path:
+    """Write a training checkpoint atomically: ``model``'s weights in full precision, an optimiser's
+    ``state_dict()`` (tensors per parameter index; its ``param_groups`` as JSON), a ``torch.Generator`` state and
+    string ``meta`` (safetensors, no pickle). ``load_sandbox_checkpoint`` reads it back; it is not a model file."""
+    from safetensors.torch import save
+
+    tensors = {f"model.{k}": (v.detach().float() if v.is_floating_point() else v.detach()).contiguous().cpu()
+               for k, v in model.state_dict().items()}
+    for index, entry in optimizer["state"].items():
+        for key, value in entry.items():
+            tensors[f"optimizer.{index}.{key}"] = value.detach().contiguous().cpu()
+    tensors["generator"] = generator.contiguous()
+    header = {**meta, "format": CHECKPOINT_FORMAT, "param_groups": json.dumps(optimizer["param_groups"])}
+    blob = save(tensors, metadata=header)
+    return atomic_write(path, lambda f: f.write(blob), mkdir=True)
+
+
+def load_sandbox_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], torch.Tensor, dict[str, str]]:
+    """``(model state dict, optimiser state dict, generator state, meta)`` of a ``save_sandbox_checkpoint`` file.
+
+    Raises:
+        ValueError: the file is not such a checkpoint (a model file, say).
+    """
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a sandbox training checkpoint (format {meta.get('format')!r}, expected "
+                         f"{CHECKPOINT_FORMAT!r}); train_sandbox(snapshot_every=...) writes them")
+    tensors = load_file(str(path))
+    model = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    optimizer = {"state": state, "param_groups": json.loads(meta["param_groups"])}
+    return model, optimizer, tensors["generator"], meta
