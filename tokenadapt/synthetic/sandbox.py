@@ -238,6 +238,8 @@ class SandboxDepthModel(nn.Module):
             [Block(c, cfg.num_heads, cfg.mlp_ratio, qkv_bias=True, **kw) for _ in range(cfg.depth)]
         )
         self.tap_norms = nn.ModuleList([nn.LayerNorm(c, **kw) for _ in range(4)])
+        self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
         if cfg.decoder == "unet":
             self._build_unet_decoder(cfg, **kw)
             return
@@ -259,11 +261,6 @@ class SandboxDepthModel(nn.Module):
             nn.ReLU(),
             nn.Conv2d(32, 1, 1, **kw),
         )
-        self._register_normalisation()
-
-    def _register_normalisation(self) -> None:
-        self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
 
     def _build_unet_decoder(self, cfg: SandboxConfig, **kw: Any) -> None:
         width = 2 * cfg.stem_widths[-1]  # the hybrid encoder's width at the tokens' stride
@@ -274,7 +271,6 @@ class SandboxDepthModel(nn.Module):
             ch = w
         self.ups = nn.ModuleList(ups)
         self.head = nn.Conv2d(cfg.stem_widths[0], 1, 1, **kw)
-        self._register_normalisation()
 
     def decoder_stages(self) -> list[nn.Module]:
         """The decoder's stages in order, for a decoder adapter (``add_calibration_tokens(decoder=...)``): DPT's
