@@ -21,7 +21,7 @@ import torch
 from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
-from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, SandboxTrainConfig, resume_point, train_sandbox
+from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, ResumeError, SandboxTrainConfig, train_sandbox
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,14 +137,12 @@ def main(argv: list[str] | None = None) -> int:
                               batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,
                               augment=AugmentConfig() if args.augment else None, precision=args.precision, target=args.target)
-    if args.resume:
-        try:
-            resume_point(cfg, args.out)  # a checkpoint of another recipe is refused before anything renders
-        except ValueError as err:
-            parser.error(f"--resume: {err}")
     t0 = time.time()
-    _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device,
-                                 snapshot_every=args.snapshot_every, resume=args.resume)
+    try:
+        _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device,
+                                     snapshot_every=args.snapshot_every, resume=args.resume)
+    except ResumeError as err:  # raised before anything renders
+        parser.error(f"--resume: {err}")
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
           f"delta1 {summary['val_delta1']:.3f}")
     return 0

@@ -31,8 +31,8 @@ from tokenadapt.synthetic.sandbox import (
 )
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["PRECISIONS", "TARGETS", "FitState", "SandboxTrainConfig", "checkpoint_path", "fit", "load_checkpoint",
-           "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
+__all__ = ["PRECISIONS", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig", "checkpoint_path", "fit",
+           "load_checkpoint", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
@@ -87,6 +87,10 @@ class FitState:
     seconds: float = 0.0  # wall time of the run so far, rendering included
 
 
+class ResumeError(ValueError):
+    """A checkpoint that cannot be resumed (another recipe's, or not a checkpoint); raised before anything renders."""
+
+
 TRAIN_SEED, VAL_SEED = 1000, 2000  # dataset seeds of the training and validation renders, plus the recipe's seed
 
 
@@ -136,7 +140,8 @@ def train_sandbox(
             generator), which is removed once ``out`` is written.
         resume: go on from ``checkpoint_path(out)`` when it exists (else start at step 0, and say so): the
             training set is rendered again, and the run continues exactly as if it had never stopped. The
-            checkpoint must come from the same recipe ``cfg``; a different one is refused before anything runs.
+            checkpoint must come from the same recipe ``cfg``; a different one raises ``ResumeError`` before
+            anything renders.
 
     Returns:
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
@@ -193,18 +198,21 @@ def resume_point(cfg: SandboxTrainConfig, out: str | Path) -> tuple[dict[str, to
     """The weights and ``FitState`` to resume recipe ``cfg`` writing ``out`` from; ``None`` without a checkpoint.
 
     Raises:
-        ValueError: the checkpoint was written by another recipe (the message names the options that differ),
+        ResumeError: the checkpoint was written by another recipe (the message names the options that differ),
             or it is not a checkpoint.
     """
     ckpt = checkpoint_path(out)
     if not ckpt.is_file():
         return None
-    saved_recipe, weights, state = load_checkpoint(ckpt)
+    try:
+        saved_recipe, weights, state = load_checkpoint(ckpt)
+    except ValueError as err:
+        raise ResumeError(str(err)) from None
     ours = json.loads(json.dumps(cfg.to_dict()))
     if saved_recipe != ours:
         diff = {k: (saved_recipe.get(k), ours.get(k)) for k in sorted(set(saved_recipe) | set(ours))
                 if saved_recipe.get(k) != ours.get(k)}
-        raise ValueError(f"resume: {ckpt} was written by another recipe, {diff} (saved, now); resume with the "
+        raise ResumeError(f"resume: {ckpt} was written by another recipe, {diff} (saved, now); resume with the "
                          "options it started with, or write to another out")
     return weights, state
 
