@@ -11,7 +11,10 @@
 5. prints the tables, checks that tokens off equals the base model bit for bit, and writes a
    figure (input | ground truth | base | +tokens | error, and AbsRel by angle from the axis).
 
-Run: python examples/fisheye_demo.py [--quick] [--out demo_out]
+Run: python examples/fisheye_demo.py [--quick] [--out demo_out] [--weights SANDBOX.safetensors]
+
+``--weights`` runs it on another sandbox (any file ``scripts/train_sandbox.py`` writes, e.g. a
+``--stem hybrid --decoder unet`` model) instead of the shipped one.
 """
 
 import argparse
@@ -29,8 +32,10 @@ from tokenadapt_lab import experiment as ex
 VARIANTS = ("base", "tokens", "rectify", "finetune")
 
 
-def ensure_sandbox():
-    """The sandbox model; trained (about 25 CPU minutes) only when no weights file exists."""
+def ensure_sandbox(weights: Path | None = None):
+    """The sandbox model at ``weights``, or the shipped one (trained, about 25 CPU minutes, when it is missing)."""
+    if weights is not None:
+        return load_sandbox_model(weights)
     if not default_weights_path().is_file():
         from tokenadapt_lab.sandbox_train import train_sandbox
 
@@ -121,12 +126,19 @@ def figure(model, tests, out: Path, tokens_model, results: dict) -> Path:
     return path
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer images and steps (under 3 minutes)")
     parser.add_argument("--out", default="demo_out", help="folder for the figure and the token file")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="sandbox weights to run on (a scripts/train_sandbox.py file; default: the shipped model)")
+    args = parser.parse_args(argv)
+    if args.weights is not None:  # validate before anything is written or rendered
+        try:
+            load_sandbox_model(args.weights)
+        except (OSError, ValueError) as err:
+            parser.error(f"--weights {args.weights}: {err}")
     ta.keep_freed_memory()  # as the tokenadapt CLI does: CPU steps reuse freed memory (tokenadapt.runtime)
     started = time.perf_counter()
     torch.manual_seed(args.seed)
@@ -139,7 +151,7 @@ def main() -> None:
     cfg = ex.ExperimentConfig(seed=args.seed)
     if args.quick:
         cfg = ex.ExperimentConfig(seed=args.seed, train_images=128, test_images=12, steps=60, batch_size=16)
-    model = ensure_sandbox()
+    model = ensure_sandbox(args.weights)
     print(f"sandbox model: {sum(p.numel() for p in model.parameters()):,} parameters; tokens: "
           f"{len(model.blocks)} blocks x {cfg.m} x {model.embed_dim} = {len(model.blocks) * cfg.m * model.embed_dim:,} "
           f"({100 * ex.parameter_share(model, cfg):.3f}% of the model)")

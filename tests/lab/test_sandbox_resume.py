@@ -92,3 +92,17 @@ def test_resume_without_a_checkpoint_starts_at_step_zero_and_a_model_file_is_no_
     assert any("no checkpoint" in line and "starting at step 0" in line for line in lines)
     with pytest.raises(ValueError, match="not a sandbox training checkpoint"):
         load_checkpoint(tmp_path / "s.safetensors")
+
+
+def test_a_truncated_checkpoint_is_refused_before_rendering_and_left_as_it_was(tmp_path, monkeypatch):
+    out = tmp_path / "s.safetensors"
+    _stop_after_first_checkpoint(monkeypatch)
+    with pytest.raises(Stop):
+        train_sandbox(CFG, progress=False, log=lambda _: None, out=out, snapshot_every=3)
+    ckpt = checkpoint_path(out)
+    cut = ckpt.read_bytes()[:-100]  # an interrupted copy of it
+    ckpt.write_bytes(cut)
+    monkeypatch.setattr(sandbox_train, "training_set", lambda *a, **k: pytest.fail("rendered before refusing"))
+    with pytest.raises(sandbox_train.ResumeError, match=r"s.resume.safetensors is not a readable safetensors file"):
+        train_sandbox(CFG, progress=False, log=lambda _: None, out=out, resume=True)
+    assert ckpt.read_bytes() == cut

@@ -264,3 +264,13 @@ def test_without_a_position_embedding_the_hybrid_has_no_such_weight_and_round_tr
     assert loaded.config == config and loaded.pos_embed is None
     with pytest.raises(ValueError, match="pos_embed=False with stem='patch'"):
         SandboxDepthModel(SandboxConfig(pos_embed=False))
+
+
+def test_a_truncated_or_foreign_weights_file_is_refused_naming_it(tmp_path):
+    good = save_sandbox_model(SandboxDepthModel(TINY), tmp_path / "m.safetensors").read_bytes()
+    for name, content in [("cut.safetensors", good[: len(good) // 2]), ("noise.safetensors", b"\xff" * 64)]:
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(ValueError, match=rf"{name} is not a readable safetensors file.*expected a sandbox model"):
+            load_sandbox_model(path)
+        assert path.read_bytes() == content

@@ -383,6 +383,22 @@ def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[s
     return atomic_write(path, lambda f: f.write(blob), mkdir=True)
 
 
+def _read(path: str | Path, what: str, tensors: bool = False) -> Any:
+    """``path``'s safetensors header metadata, or with ``tensors`` its tensors; a truncated or foreign file
+    raises ValueError naming it and ``what`` it should have been."""
+    from safetensors import SafetensorError, safe_open
+    from safetensors.torch import load_file
+
+    try:
+        if tensors:
+            return load_file(str(path))
+        with safe_open(str(path), framework="pt") as fh:
+            return fh.metadata() or {}
+    except SafetensorError as err:
+        raise ValueError(f"{path} is not a readable safetensors file ({err}); expected a {what} "
+                         "written by tokenadapt (truncated by an interrupted copy? write it again)") from err
+
+
 def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDepthModel:
     """The trained sandbox model in eval mode, from ``path`` or the shipped weights.
 
@@ -392,27 +408,26 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
 
     Raises:
         FileNotFoundError: if there is no weights file; the message says how to make one.
+        ValueError: the file is not a sandbox model (truncated, or another kind of file).
     """
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
     path = Path(path) if path is not None else default_weights_path()
     if not path.is_file():
         raise FileNotFoundError(
             f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
             "or pass the path of a trained file"
         )
-    with safe_open(str(path), framework="pt") as fh:
-        meta = fh.metadata() or {}
+    meta = _read(path, "sandbox model")
     if meta.get("format") != "tokenadapt.sandbox" or "config" not in meta:
         raise ValueError(f"{path} is not a tokenadapt sandbox model (metadata {sorted(meta)}); expected 'format' and 'config'")
     model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(meta["config"])))
-    state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(path)).items()}
+    stored = _read(path, "sandbox model", tensors=True)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in stored.items()}
     model.load_state_dict(state)
     return model.to(device).eval()
 
 
 CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
+
 
 
 def save_sandbox_checkpoint(path: str | Path, model: nn.Module, optimizer: dict[str, Any], generator: torch.Tensor,
@@ -437,17 +452,14 @@ def load_sandbox_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], 
     """``(model state dict, optimiser state dict, generator state, meta)`` of a ``save_sandbox_checkpoint`` file.
 
     Raises:
-        ValueError: the file is not such a checkpoint (a model file, say).
+        ValueError: the file is not such a checkpoint (a model file, say), or not a readable safetensors file.
     """
-    from safetensors import safe_open
-    from safetensors.torch import load_file
 
-    with safe_open(str(path), framework="pt") as fh:
-        meta = fh.metadata() or {}
+    meta = _read(path, "sandbox training checkpoint")
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a sandbox training checkpoint (format {meta.get('format')!r}, expected "
                          f"{CHECKPOINT_FORMAT!r}); train_sandbox(snapshot_every=...) writes them")
-    tensors = load_file(str(path))
+    tensors = _read(path, "sandbox training checkpoint", tensors=True)
     model = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
