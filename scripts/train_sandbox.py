@@ -53,6 +53,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stem-widths", type=int, nargs="+", default=None, metavar="W",
                         help="--stem hybrid: channels of its stages at strides 1, 2, 4 (default: 24 48 96), and 8 with "
                              "--patch-size 16")
+    parser.add_argument("--stem-stride", type=int, choices=(1, 2), default=None,
+                        help="--stem hybrid --decoder unet: stride of the encoder's first stage; 2 has no full-resolution "
+                             "stage (--stem-widths then name the stride-2, 4 ... stages; with --patch-size 16, three) and "
+                             "upsamples the stride-2 prediction, as DPT's head does (patch 16: 1.45x fewer FLOPs per step, "
+                             "benchmarks/train_precision.py)")
     parser.add_argument("--decoder", choices=("dpt", "unet"), default=None,
                         help="DPT's fusion decoder (the shipped model's), or 'unet': with --stem hybrid, a U-Net up path "
                              "over the encoder's stride-4, -2, -1 maps (TransUNet's layout)")
@@ -128,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--stem-widths {' '.join(map(str, args.stem_widths))} with --stem {model.stem}; the widths "
                          "are the hybrid encoder's, so add --stem hybrid")
         model = dataclasses.replace(model, stem_widths=tuple(args.stem_widths))
+    if args.stem_stride:
+        model = dataclasses.replace(model, stem_stride=args.stem_stride)
     try:
         SandboxDepthModel(model)  # the model's own check of the architecture, before anything is rendered
     except ValueError as err:

@@ -36,6 +36,9 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--stem", "hybrid", "--decoder", "unet", "--patch-size", "16"], "16 with four"),
     (["--lr", "0"], "--lr 0.0; expected a learning rate"),
     (["--warmup", "-5"], "--warmup -5; expected 0 or more"),
+    (["--stem-stride", "2"], "stem_stride=2 with stem='patch'"),
+    (["--stem", "hybrid", "--decoder", "unet", "--patch-size", "16", "--stem-stride", "2", "--stem-widths", "8", "16"],
+     "16 with three"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
@@ -89,3 +92,15 @@ def test_bf16_snapshots_are_written_beside_the_weights_with_their_step(tmp_path,
     final, snap = metas
     assert final["recipe"]["precision"] == "bf16" and snap["recipe"] == final["recipe"]
     assert snap["snapshot_step"] == 2 and "snapshot_step" not in final and snap["final_loss"] is None
+
+
+def test_a_stride_2_stem_is_recorded(tmp_path, load_script):
+    from tokenadapt.synthetic.sandbox import load_sandbox_model
+
+    out = tmp_path / "s2.safetensors"
+    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "4", "--embed-dim", "32", "--depth", "2",
+                                              "--heads", "2", "--stem", "hybrid", "--decoder", "unet", "--patch-size", "16",
+                                              "--stem-stride", "2", "--stem-widths", "8", "16", "24",
+                                              "--out", str(out)]) == 0
+    config = load_sandbox_model(out).config
+    assert (config.stem_stride, config.stem_widths, config.patch_size) == (2, (8, 16, 24), 16)

@@ -97,6 +97,7 @@ HYBRID = SandboxConfig(img_size=32, embed_dim=48, depth=4, num_heads=2, taps=(0,
                        stem_widths=(8, 12, 16))
 UNET = SandboxConfig(**{**HYBRID.to_dict(), "decoder": "unet"})
 UNET16 = SandboxConfig(**{**UNET.to_dict(), "patch_size": 16, "stem_widths": (8, 8, 12, 16)})  # stride-16 tokens
+UNET16S2 = SandboxConfig(**{**UNET16.to_dict(), "stem_widths": (8, 12, 16), "stem_stride": 2})  # no stride-1 stage
 
 
 @pytest.mark.parametrize("patch", [4, 8, 16])
@@ -112,7 +113,8 @@ def test_conv_stem_shapes_and_its_decoder_skip(patch):
         assert not torch.equal(model(x), out)  # the stride-2 stem map reaches the decoder
 
 
-@pytest.mark.parametrize("config", [CONV, HYBRID, UNET, UNET16], ids=["conv", "hybrid", "hybrid-unet", "hybrid-unet-16"])
+@pytest.mark.parametrize("config", [CONV, HYBRID, UNET, UNET16, UNET16S2],
+                         ids=["conv", "hybrid", "hybrid-unet", "hybrid-unet-16", "hybrid-unet-16-stride-2"])
 def test_conv_and_hybrid_stems_tokens_off_bit_exact_and_round_trip(tmp_path, config):
     import tokenadapt as ta
 
@@ -165,16 +167,17 @@ def test_hybrid_stem_bad_options_raise(options, match):
         SandboxDepthModel(SandboxConfig(**{**HYBRID.to_dict(), **options}))
 
 
-@pytest.mark.parametrize("config", [UNET, UNET16], ids=["p8", "p16"])
+@pytest.mark.parametrize("config", [UNET, UNET16, UNET16S2], ids=["p8", "p16", "p16-stride-2"])
 def test_unet_decoder_shapes_and_every_encoder_map_and_tap_reaches_the_output(config):
     model = SandboxDepthModel(config).eval()
     assert not hasattr(model, "fusion") and not hasattr(model, "hybrid_skips")  # no DPT decoder alongside
     assert len(model.ups) == len(config.stem_widths) and model.pos_embed.shape[1] == (32 // config.patch_size) ** 2
+    assert model.patch_embed.stages[0][0][0].stride == (config.stem_stride,) * 2
     x = torch.rand(2, 3, 48, 64)
     with torch.no_grad():
         out = model(x)
         assert out.shape == (2, 48, 64) and bool((out >= 0).all()) and bool(torch.isfinite(out).all())
-        for k, up in enumerate(model.ups):  # strides p/2 ... 1: the channels after the up-sampled ones are the skip's
+        for k, up in enumerate(model.ups):  # strides p/2 ... s: the channels after the up-sampled ones are the skip's
             conv = up[0][0]
             saved = conv.weight.clone()
             conv.weight[:, conv.in_channels - config.stem_widths[-1 - k]:] = 0
@@ -216,14 +219,20 @@ def test_unet_decoder_takes_a_decoder_adapter_switched_with_its_tokens():
                                             ({"decoder": "unet", "stem": "conv"}, "decoder='unet' with stem='hybrid'"),
                                             ({"patch_size": 16}, "16 with four"),
                                             ({"patch_size": 4, "stem_widths": (8, 8)}, "patch_size=4"),
-                                            ({"stem_widths": (8, 0, 16)}, "three positive widths")])
+                                            ({"stem_widths": (8, 0, 16)}, "three positive widths"),
+                                            ({"stem_stride": 3}, "stem_stride=3"),
+                                            ({"stem_stride": 2}, "patch_size=8 with two positive widths or 16 with three"),
+                                            ({"stem_stride": 2, "decoder": "dpt"}, "stem_stride=2 with stem='hybrid', "
+                                                                                    "decoder='dpt'")])
 def test_unet_decoder_bad_options_raise(options, match):
     with pytest.raises(ValueError, match=match):
         SandboxDepthModel(SandboxConfig(**{**UNET.to_dict(), **options}))
     assert SandboxConfig.from_dict({"stem": "hybrid"}).decoder == "dpt"  # files written before the option load as DPT
+    assert SandboxConfig.from_dict({"stem": "hybrid"}).stem_stride == 1  # ... and with their full-resolution stage
 
 
-@pytest.mark.parametrize("config", [TINY, HYBRID, UNET, UNET16], ids=["patch", "hybrid", "hybrid-unet", "hybrid-unet-16"])
+@pytest.mark.parametrize("config", [TINY, HYBRID, UNET, UNET16, UNET16S2],
+                         ids=["patch", "hybrid", "hybrid-unet", "hybrid-unet-16", "hybrid-unet-16-stride-2"])
 def test_every_decoder_stage_an_adapter_modulates_reaches_the_output(config):
     import tokenadapt as ta
     from tokenadapt.decoder import stage_channels

@@ -53,6 +53,11 @@ class SandboxConfig:
     # decoder="unet" and a fourth, stride-8 stage).
     stem: str = "patch"
     stem_widths: tuple[int, ...] = (24, 48, 96)  # hybrid only: the stride-1, -2, -4 (and -8) stages' widths
+    # hybrid with decoder="unet" only: the stride of the encoder's first stage. 2 leaves out the full-resolution
+    # stage (stem_widths are then the stride-2, -4 ... stages'); the up path ends at stride 2 and its 1x1 head is
+    # upsampled bilinearly to the image, as DPT's head upsamples its stride-2 map (the stride-16 model's two
+    # full-resolution stages are 31% of its training FLOPs: benchmarks/train_precision.py).
+    stem_stride: int = 1
     # "dpt": DPT's reassemble + fusion decoder. "unet" (stem="hybrid" only): the four taps, layer-normed and
     # concatenated, 1x1 to twice the last stage's width, then a U-Net up path (bilinear up, concatenate the
     # encoder's map of each stride p/2 ... 1, two conv + GroupNorm + ReLU) and a 1x1 head: TransUNet's layout,
@@ -142,17 +147,18 @@ def _conv_gn(cin: int, cout: int, stride: int = 1, **kw: Any) -> nn.Sequential:
 
 
 class _HybridStem(nn.Module):
-    """Convolutional encoder: one stage per width at strides 1, 2, 4 (, 8) (two ``_conv_gn`` each, the first
-    strided), a stride-2 ``_conv_gn`` to the tokens' stride ``p = 2 ** len(widths)``, then 1x1 to ``c``.
+    """Convolutional encoder: one stage per width at strides s, 2s, 4s ... (``s = first_stride``; two ``_conv_gn``
+    each, the first strided), a stride-2 ``_conv_gn`` to the tokens' stride ``p = s * 2 ** len(widths)``, then 1x1
+    to ``c``.
 
     Returns the patch map ``(B, c, H / p, W / p)`` and the stages' maps, finest first, for the decoder.
     """
 
-    def __init__(self, c: int, widths: tuple[int, ...], **kw: Any) -> None:
+    def __init__(self, c: int, widths: tuple[int, ...], first_stride: int = 1, **kw: Any) -> None:
         super().__init__()
         stages, ch = [], 3
         for i, w in enumerate(widths):
-            stages.append(nn.Sequential(_conv_gn(ch, w, 1 if i == 0 else 2, **kw), _conv_gn(w, w, **kw)))
+            stages.append(nn.Sequential(_conv_gn(ch, w, first_stride if i == 0 else 2, **kw), _conv_gn(w, w, **kw)))
             ch = w
         self.stages = nn.ModuleList(stages)
         self.down = _conv_gn(ch, 2 * ch, 2, **kw)
@@ -198,12 +204,18 @@ class SandboxDepthModel(nn.Module):
             raise ValueError(f"stem='hybrid' with patch_size={cfg.patch_size} and stem_widths={cfg.stem_widths}: its "
                              "encoder has stages at strides 1, 2 and 4 before the stride-8 tokens, so use patch_size=8 "
                              "and three positive widths (e.g. (24, 48, 96)); decoder='unet' also takes patch_size=16")
+        if cfg.stem_stride not in (1, 2) or (cfg.stem_stride == 2 and (cfg.stem, cfg.decoder) != ("hybrid", "unet")):
+            raise ValueError(f"stem_stride={cfg.stem_stride} with stem={cfg.stem!r}, decoder={cfg.decoder!r}; use 1, or 2 "
+                             "with stem='hybrid' and decoder='unet' (whose up path then ends at stride 2)")
         if cfg.stem == "hybrid" and cfg.decoder == "unet" and (
-                cfg.patch_size not in (8, 16) or 2 ** len(cfg.stem_widths) != cfg.patch_size or min(cfg.stem_widths) < 1):
-            raise ValueError(f"stem='hybrid', decoder='unet' with patch_size={cfg.patch_size} and stem_widths="
-                             f"{cfg.stem_widths}: the encoder has one stage per stride 1, 2, ... p/2 before the stride-p "
-                             "tokens, so use patch_size=8 with three positive widths (e.g. (24, 48, 96)) or 16 with four "
-                             "(e.g. (24, 48, 96, 192))")
+                cfg.patch_size not in (8, 16) or cfg.stem_stride * 2 ** len(cfg.stem_widths) != cfg.patch_size
+                or min(cfg.stem_widths) < 1):
+            first = cfg.stem_stride
+            n8, n16 = ("three", "four") if first == 1 else ("two", "three")
+            raise ValueError(f"stem='hybrid', decoder='unet' with patch_size={cfg.patch_size}, stem_stride={first} and "
+                             f"stem_widths={cfg.stem_widths}: the encoder has one stage per stride {first}, {2 * first}, "
+                             f"... p/2 before the stride-p tokens, so use patch_size=8 with {n8} positive widths or 16 "
+                             f"with {n16} (e.g. {(24, 48, 96, 96)[first - 1:]})")
         if cfg.decoder not in ("dpt", "unet") or (cfg.decoder == "unet" and cfg.stem != "hybrid"):
             raise ValueError(f"decoder={cfg.decoder!r} with stem={cfg.stem!r}; use decoder='dpt' (any stem), or "
                              "decoder='unet' with stem='hybrid' (its up path concatenates the hybrid encoder's maps)")
@@ -224,7 +236,7 @@ class SandboxDepthModel(nn.Module):
             self.patch_embed = _ConvStem(c, cfg.patch_size, **kw)
             self.stem_skip = nn.Conv2d(self.patch_embed.skip_channels, f, 3, padding=1, **kw)
         else:
-            self.patch_embed = _HybridStem(c, cfg.stem_widths, **kw)
+            self.patch_embed = _HybridStem(c, cfg.stem_widths, cfg.stem_stride, **kw)
         if cfg.stem == "hybrid" and cfg.decoder == "dpt":
             w1, w2, w4 = cfg.stem_widths
             # stride 4 joins the finest tap, stride 2 the fused map, stride 1 the head's full-resolution stage
@@ -320,9 +332,12 @@ class SandboxDepthModel(nn.Module):
         if self.config.decoder == "unet":
             y = self.bottleneck(torch.cat([norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)
                                            for tok, norm in zip(taps, self.tap_norms)], 1))
-            for up, skip in zip(self.ups, reversed(fine)):  # strides p/2, ..., 2, 1
+            for up, skip in zip(self.ups, reversed(fine)):  # strides p/2, ..., 2s, s (s: stem_stride)
                 y = up(torch.cat([_resized(y, skip), skip], 1))
-            return F.softplus(self.head(y)[:, 0])  # the stride-1 map has the image's size
+            y = self.head(y)  # (B, 1, stride s)
+            if self.config.stem_stride != 1:
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
+            return F.softplus(y[:, 0])
         maps = []
         for k, (tok, norm) in enumerate(zip(taps, self.tap_norms)):
             spatial = norm(tok).transpose(1, 2).reshape(b, -1, gh, gw)  # (B, C, gh, gw)
