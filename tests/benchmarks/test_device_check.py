@@ -230,6 +230,9 @@ def test_main_on_a_pretend_gpu_writes_the_whole_report(tmp_path, monkeypatch, ca
             dc.Stage("3. training", 0.2, [("tiny", lambda: [dc.device_step_cost(TINY["da"], (28, 28), 2, 1, device="cpu")])]),
             dc.Stage("4. ddp", 0.2, [("gloo", lambda: [dc.ddp_smoke(TINY["da"], (28, 28), 2, 1, "cpu", "gloo")])])]
     monkeypatch.setattr(dc, "stages", lambda args: tiny)
+    # The budget counts from the module's import (its imports are part of a device slot); in a test suite that
+    # import happened at collection, so start the clock here or the tests run before this one eat the budget.
+    monkeypatch.setattr(dc, "STARTED", time.monotonic())
     assert dc.main(["--out", str(tmp_path / "r"), "--budget-s", "120"]) == 0
     report = json.loads((tmp_path / "r" / "report.json").read_text())
     assert report["complete"] and report["device"]["gpu"] == "pretend"
