@@ -134,9 +134,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--weights", type=Path, default=None,
                         help="sandbox weights to run on (a scripts/train_sandbox.py file; default: the shipped model)")
     args = parser.parse_args(argv)
-    if args.weights is not None:  # validate before anything is written or rendered
+    model = None
+    if args.weights is not None:  # loaded (so validated) before anything is written or rendered
         try:
-            load_sandbox_model(args.weights)
+            model = ensure_sandbox(args.weights)
         except (OSError, ValueError) as err:
             parser.error(f"--weights {args.weights}: {err}")
     ta.keep_freed_memory()  # as the tokenadapt CLI does: CPU steps reuse freed memory (tokenadapt.runtime)
@@ -151,7 +152,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = ex.ExperimentConfig(seed=args.seed)
     if args.quick:
         cfg = ex.ExperimentConfig(seed=args.seed, train_images=128, test_images=12, steps=60, batch_size=16)
-    model = ensure_sandbox(args.weights)
+    if model is None:
+        model = ensure_sandbox()
     print(f"sandbox model: {sum(p.numel() for p in model.parameters()):,} parameters; tokens: "
           f"{len(model.blocks)} blocks x {cfg.m} x {model.embed_dim} = {len(model.blocks) * cfg.m * model.embed_dim:,} "
           f"({100 * ex.parameter_share(model, cfg):.3f}% of the model)")

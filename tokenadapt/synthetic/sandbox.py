@@ -13,8 +13,10 @@ this project can download. Its layout is what the calibration-token core expects
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -398,17 +400,14 @@ def save_sandbox_model(model: SandboxDepthModel, path: str | Path, extra: dict[s
     return atomic_write(path, lambda f: f.write(blob), mkdir=True)
 
 
-def _read(path: str | Path, what: str, tensors: bool = False) -> Any:
-    """``path``'s safetensors header metadata, or with ``tensors`` its tensors; a truncated or foreign file
-    raises ValueError naming it and ``what`` it should have been."""
-    from safetensors import SafetensorError, safe_open
-    from safetensors.torch import load_file
+@contextlib.contextmanager
+def _readable(path: str | Path, what: str) -> Iterator[None]:
+    """Turn safetensors' own error on a truncated or foreign file into a ValueError naming it and ``what`` it should
+    have been."""
+    from safetensors import SafetensorError
 
     try:
-        if tensors:
-            return load_file(str(path))
-        with safe_open(str(path), framework="pt") as fh:
-            return fh.metadata() or {}
+        yield
     except SafetensorError as err:
         raise ValueError(f"{path} is not a readable safetensors file ({err}); expected a {what} "
                          "written by tokenadapt (truncated by an interrupted copy? write it again)") from err
@@ -431,18 +430,22 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
             f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
             "or pass the path of a trained file"
         )
-    meta = _read(path, "sandbox model")
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with _readable(path, "sandbox model"), safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
     if meta.get("format") != "tokenadapt.sandbox" or "config" not in meta:
         raise ValueError(f"{path} is not a tokenadapt sandbox model (metadata {sorted(meta)}); expected 'format' and 'config'")
     model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(meta["config"])))
-    stored = _read(path, "sandbox model", tensors=True)
+    with _readable(path, "sandbox model"):
+        stored = load_file(str(path))
     state = {k: v.float() if v.is_floating_point() else v for k, v in stored.items()}
     model.load_state_dict(state)
     return model.to(device).eval()
 
 
 CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
-
 
 
 def save_sandbox_checkpoint(path: str | Path, model: nn.Module, optimizer: dict[str, Any], generator: torch.Tensor,
@@ -469,12 +472,16 @@ def load_sandbox_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], 
     Raises:
         ValueError: the file is not such a checkpoint (a model file, say), or not a readable safetensors file.
     """
+    from safetensors import safe_open
+    from safetensors.torch import load_file
 
-    meta = _read(path, "sandbox training checkpoint")
+    with _readable(path, "sandbox training checkpoint"), safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a sandbox training checkpoint (format {meta.get('format')!r}, expected "
                          f"{CHECKPOINT_FORMAT!r}); train_sandbox(snapshot_every=...) writes them")
-    tensors = _read(path, "sandbox training checkpoint", tensors=True)
+    with _readable(path, "sandbox training checkpoint"):
+        tensors = load_file(str(path))
     model = {k.removeprefix("model."): v for k, v in tensors.items() if k.startswith("model.")}
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
