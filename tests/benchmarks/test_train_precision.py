@@ -12,7 +12,10 @@ def test_table_has_both_precisions_and_their_ratio(monkeypatch, capsys):
     assert train_precision.main(["--models", "vit", "--steps", "1", "--repeats", "1", "--batch-size", "2"]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| vit |"))
     gflop, fp32, bf16, fp32_rel, bf16_rel, ratio = (float(cell) for cell in row.strip("|").split("|")[1:])
-    assert gflop > 0 and fp32 > 0 and bf16 > 0 and ratio == pytest.approx(fp32 / bf16, abs=0.01)
+    assert gflop > 0 and fp32 > 0 and bf16 > 0
+    # the cells are rounded (times to 3 places, the ratio to 2), so the ratio of the printed times brackets it
+    half = 0.0005
+    assert (fp32 - half) / (bf16 + half) - 0.005 <= ratio <= (fp32 + half) / (bf16 - half) + 0.005
     assert fp32_rel == bf16_rel == 1.0  # the first model against itself
 
 
