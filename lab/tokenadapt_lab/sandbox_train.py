@@ -209,12 +209,25 @@ def resume_point(cfg: SandboxTrainConfig, out: str | Path) -> tuple[dict[str, to
     except ValueError as err:
         raise ResumeError(str(err)) from None
     ours = json.loads(json.dumps(cfg.to_dict()))
+    saved_recipe = _with_later_defaults(saved_recipe)
     if saved_recipe != ours:
         diff = {k: (saved_recipe.get(k), ours.get(k)) for k in sorted(set(saved_recipe) | set(ours))
                 if saved_recipe.get(k) != ours.get(k)}
         raise ResumeError(f"resume: {ckpt} was written by another recipe, {diff} (saved, now); resume with the "
                          "options it started with, or write to another out")
     return weights, state
+
+
+def _with_later_defaults(recipe: dict[str, Any]) -> dict[str, Any]:
+    """``recipe`` (a checkpoint's) with the options added since it was written at their defaults.
+
+    Every option added to ``SandboxTrainConfig`` or ``SandboxConfig`` defaults to what the code did before it
+    existed (``stem_stride`` 1, ``target`` z-depth, ...), so a checkpoint without it was written by that recipe.
+    """
+    filled = {**json.loads(json.dumps(SandboxTrainConfig().to_dict())), **recipe}
+    if isinstance(recipe.get("model"), dict):
+        filled["model"] = {**json.loads(json.dumps(SandboxConfig().to_dict())), **recipe["model"]}
+    return filled
 
 
 def checkpoint_path(out: str | Path) -> Path:

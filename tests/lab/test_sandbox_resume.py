@@ -67,6 +67,26 @@ def test_a_checkpoint_of_another_recipe_is_refused_and_left_as_it_was(tmp_path, 
         load_sandbox_model(checkpoint_path(out))  # a checkpoint is not a model file, and says so
 
 
+def test_a_checkpoint_from_before_an_option_existed_resumes_as_its_default(tmp_path, monkeypatch):
+    # a run started before stem_stride and target were options: its recipe has neither, and it used what their
+    # defaults do now (stride 1, z-depth); resuming it with today's code must not call that another recipe
+    out = tmp_path / "s.safetensors"
+    with monkeypatch.context() as patch:
+        _stop_after_first_checkpoint(patch)
+        with pytest.raises(Stop):
+            train_sandbox(CFG, progress=False, log=lambda m: None, out=out, snapshot_every=3)
+    recipe, weights, state = load_checkpoint(checkpoint_path(out))
+    del recipe["model"]["stem_stride"], recipe["target"]
+    monkeypatch.setattr(sandbox_train, "load_checkpoint", lambda path: (recipe, weights, state))
+    lines = []
+    train_sandbox(CFG, progress=False, log=lines.append, out=out, snapshot_every=3, resume=True)
+    assert any("step 3 of 6" in line for line in lines) and out.is_file()
+    recipe["model"]["stem_stride"] = 2  # a saved option that differs is still another recipe
+    checkpoint_path(out).touch()  # the finished run removed its checkpoint; the patched loader reads none
+    with pytest.raises(ValueError, match=r"another recipe, \{'model'"):
+        sandbox_train.resume_point(CFG, out)
+
+
 def test_the_script_refuses_another_recipes_checkpoint_without_a_traceback(tmp_path, monkeypatch, capsys, load_script):
     out = tmp_path / "s.safetensors"
     argv = ["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
