@@ -47,9 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def table(results: dict[str, dict], cfg: LadderConfig) -> str:
-    """Markdown: mean ± std over seeds of AbsRel and gap closed per family and lens."""
-    seeds = sorted(results)
-    first = results[seeds[0]]
+    """Markdown: mean ± std over seeds of AbsRel and gap closed per family and lens (the by-angle column: the mean);
+    a row run on only some of the seeds says which."""
+    seeds = sorted(results, key=int)
     lenses = [f"kb-{int(f)}" for f in cfg.lenses]
     cols = [f"{fam} {lens}" for fam in cfg.families for lens in lenses]
     head = ["row", "trained params", "off = base"] + [f"{c} AbsRel (gap closed)" for c in cols] + [
@@ -66,19 +66,22 @@ def table(results: dict[str, dict], cfg: LadderConfig) -> str:
         return f"{mean:.0f}%" + (f" ± {sd:.0f}" if len(values) > 1 else "") if pct else (
             f"{mean:.3f}" + (f" ± {sd:.3f}" if len(values) > 1 else ""))
 
-    for row in first:
-        runs = [results[s][row] for s in seeds if row in results[s] and "base" in results[s]]
+    for row in dict.fromkeys(r for s in seeds for r in results[s]):  # every seed's rows, in the order run
+        having = [s for s in seeds if row in results[s] and "base" in results[s]]
+        runs = [results[s][row] for s in having]
         if not runs:
             continue
-        cells = [row, f"{runs[0]['trained_parameters']:,}", "yes" if runs[0]["switchable"] else "no"]
+        name = row if len(having) == len(seeds) else f"{row}, seeds {' '.join(having)}"
+        cells = [name, f"{runs[0]['trained_parameters']:,}", "yes" if runs[0]["switchable"] else "no"]
         for fam in cfg.families:
             for lens in lenses:
                 ab = stat([r["tests"][f"{fam}/{lens}"]["abs_rel"] for r in runs])
-                closed = stat([gap_closed(results[s], row, fam, lens) for s in seeds if row in results[s]], pct=True)
+                closed = stat([gap_closed(results[s], row, fam, lens) for s in having], pct=True)
                 cells.append(f"{ab} ({closed})")
         cells += [stat([r["tests"][f"{fam}/perspective"]["abs_rel"] for r in runs]) for fam in cfg.families]
-        bins = runs[0]["tests"][f"{cfg.families[0]}/{lenses[-1]}"].get("bins", {})
-        cells.append(" / ".join(f"{bins[b]['abs_rel']:.3f}" if b in bins else "-" for b in ("0-30", "30-60", "60-90")))
+        widest = [r["tests"][f"{cfg.families[0]}/{lenses[-1]}"].get("bins", {}) for r in runs]
+        cells.append(" / ".join(f"{statistics.fmean(b[band]['abs_rel'] for b in widest if band in b):.3f}"
+                                if any(band in b for b in widest) else "-" for band in ("0-30", "30-60", "60-90")))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -91,9 +94,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"capacity_ladder: unknown rows {unknown}; known: {ROWS}", file=sys.stderr)
         return 2
     rows = ["base", *[r for r in args.rows if r != "base"]]  # gap closed needs the base row
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if "seeds" in results:  # a committed results file (benchmarks/RESULTS_ladder_*.json) keeps the seeds there
+        if not args.table_only:
+            print(f"capacity_ladder: --out {args.out} is a committed results file; write new runs to another --out "
+                  "and add it with --merge", file=sys.stderr)
+            return 2
+        results = results["seeds"]
     base_model = None if args.table_only else load_sandbox_model(args.weights)
+    if not args.table_only:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
     for seed in [] if args.table_only else args.seeds:
         cfg = LadderConfig(families=tuple(args.families), lenses=tuple(args.lenses), steps=args.steps,
                            train_images=args.train_images, test_images=args.test_images, seed=seed)

@@ -21,3 +21,36 @@ def test_merge_reads_a_committed_results_file_and_a_run_file(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "| fisheye GT (library): tokens m=8 | 8 | yes | 0.150 (50%)" in table
     assert "| oracle: tokens m=8 | 8 | yes | 0.180 (20%)" in table
+
+
+def test_the_by_angle_column_is_the_mean_over_seeds(tmp_path, capsys):
+    def with_bins(row: dict, inner: float, outer: float) -> dict:
+        row["tests"]["room/kb-160"]["bins"] = {"0-30": {"abs_rel": inner}, "60-90": {"abs_rel": outer}}
+        return row
+
+    run = {"0": {"base": with_bins(_row(0.2), 0.1, 0.3)}, "1": {"base": with_bins(_row(0.2), 0.2, 0.5)}}
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    assert capacity_ladder.main(["--table-only", "--out", str(tmp_path / "run.json")]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| base |"))
+    assert row.endswith("| 0.150 / - / 0.400 |")  # not seed 0's 0.100 / - / 0.300
+
+
+def test_a_row_of_only_some_seeds_is_in_the_table_and_names_its_seeds(tmp_path, capsys):
+    committed = {"seeds": {"0": {"base": _row(0.2)}}}
+    run = {"1": {"base": _row(0.2), "oracle: decoder+head (encoder frozen)": _row(0.12)},
+           "2": {"base": _row(0.2), "oracle: decoder+head (encoder frozen)": _row(0.14)}}
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    (tmp_path / "committed.json").write_text(json.dumps(committed))
+    assert capacity_ladder.main(["--table-only", "--out", str(tmp_path / "committed.json"), "--merge",
+                                 str(tmp_path / "run.json")]) == 0
+    table = capsys.readouterr().out
+    assert "| oracle: decoder+head (encoder frozen), seeds 1 2 | 8 | yes | 0.130 ± 0.014 (70% ± 14)" in table
+    assert "| base | 8 | yes | 0.200 ± 0.000 (0% ± 0)" in table
+
+
+def test_new_runs_are_not_written_into_a_committed_results_file(tmp_path, capsys):
+    committed = tmp_path / "committed.json"
+    committed.write_text(json.dumps({"sandbox": "shipped", "seeds": {"0": {"base": _row(0.2)}}}))
+    before = committed.read_bytes()
+    assert capacity_ladder.main(["--out", str(committed), "--steps", "1"]) == 2
+    assert "committed results file" in capsys.readouterr().err and committed.read_bytes() == before
