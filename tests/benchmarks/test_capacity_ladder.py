@@ -11,14 +11,21 @@ def _row(fish: float, persp: float = 0.1) -> dict:
     return {"tests": tests, "trained_parameters": 8, "switchable": True}
 
 
+def _table(tmp_path, capsys, out: dict, *merge: dict) -> str:
+    """The table ``--table-only`` prints for results file ``out`` and the ``merge`` files."""
+    paths = []
+    for i, data in enumerate((out, *merge)):
+        paths.append(tmp_path / f"results{i}.json")
+        paths[-1].write_text(json.dumps(data))
+    argv = ["--table-only", "--out", str(paths[0])] + (["--merge", *map(str, paths[1:])] if merge else [])
+    assert capacity_ladder.main(argv) == 0
+    return capsys.readouterr().out
+
+
 def test_merge_reads_a_committed_results_file_and_a_run_file(tmp_path, capsys):
     run = {"0": {"base": _row(0.2), "fisheye GT (library): tokens m=8": _row(0.15)}}
     committed = {"sandbox": "shipped", "steps": 400, "seeds": {"0": {"base": _row(0.2), "oracle: tokens m=8": _row(0.18)}}}
-    (tmp_path / "run.json").write_text(json.dumps(run))
-    (tmp_path / "committed.json").write_text(json.dumps(committed))
-    assert capacity_ladder.main(["--table-only", "--out", str(tmp_path / "run.json"), "--merge",
-                                 str(tmp_path / "committed.json")]) == 0
-    table = capsys.readouterr().out
+    table = _table(tmp_path, capsys, run, committed)
     assert "| fisheye GT (library): tokens m=8 | 8 | yes | 0.150 (50%)" in table
     assert "| oracle: tokens m=8 | 8 | yes | 0.180 (20%)" in table
 
@@ -29,9 +36,7 @@ def test_the_by_angle_column_is_the_mean_over_seeds(tmp_path, capsys):
         return row
 
     run = {"0": {"base": with_bins(_row(0.2), 0.1, 0.3)}, "1": {"base": with_bins(_row(0.2), 0.2, 0.5)}}
-    (tmp_path / "run.json").write_text(json.dumps(run))
-    assert capacity_ladder.main(["--table-only", "--out", str(tmp_path / "run.json")]) == 0
-    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| base |"))
+    row = next(line for line in _table(tmp_path, capsys, run).splitlines() if line.startswith("| base |"))
     assert row.endswith("| 0.150 / - / 0.400 |")  # not seed 0's 0.100 / - / 0.300
 
 
@@ -39,11 +44,7 @@ def test_a_row_of_only_some_seeds_is_in_the_table_and_names_its_seeds(tmp_path, 
     committed = {"seeds": {"0": {"base": _row(0.2)}}}
     run = {"1": {"base": _row(0.2), "oracle: decoder+head (encoder frozen)": _row(0.12)},
            "2": {"base": _row(0.2), "oracle: decoder+head (encoder frozen)": _row(0.14)}}
-    (tmp_path / "run.json").write_text(json.dumps(run))
-    (tmp_path / "committed.json").write_text(json.dumps(committed))
-    assert capacity_ladder.main(["--table-only", "--out", str(tmp_path / "committed.json"), "--merge",
-                                 str(tmp_path / "run.json")]) == 0
-    table = capsys.readouterr().out
+    table = _table(tmp_path, capsys, committed, run)
     assert "| oracle: decoder+head (encoder frozen), seeds 1 2 | 8 | yes | 0.130 ± 0.014 (70% ± 14)" in table
     assert "| base | 8 | yes | 0.200 ± 0.000 (0% ± 0)" in table
 
