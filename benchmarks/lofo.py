@@ -48,7 +48,8 @@ def train_missing(families: list[str], out: Path, train_args: list[str], jobs: i
     while todo or running:
         while todo and len(running) < jobs:
             family = todo.pop(0)
-            log = open(out / f"lofo_{family}.log", "w")  # noqa: SIM115 - closed when the process ends
+            # appended: a run resumed with --resume keeps the log of the steps before it
+            log = open(out / f"lofo_{family}.log", "a")  # noqa: SIM115 - closed when the process ends
             cmd = [sys.executable, str(TRAINER), "--hold-out", family, "--out", str(weights_for(out, family)),
                    "--threads", "1", *train_args]
             print(f"training without {family}: {' '.join(cmd[1:])}", flush=True)

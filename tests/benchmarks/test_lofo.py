@@ -51,3 +51,13 @@ def test_bad_arguments_are_refused_before_any_training(tmp_path, argv, message, 
 def test_a_failed_training_stops_with_its_log(tmp_path):
     with pytest.raises(SystemExit, match="training without room failed"):
         lofo.main(["--out", str(tmp_path / "o"), "--families", "room", "--", "--steps", "0"])
+
+
+def test_a_resumed_run_keeps_the_log_of_its_earlier_steps(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "lofo_room.log").write_text("step 8000/16000 loss 0.06\n")  # what the interrupted run logged
+    with pytest.raises(SystemExit):
+        lofo.main(["--out", str(out), "--families", "room", "--", "--steps", "0"])
+    log = (out / "lofo_room.log").read_text()
+    assert log.startswith("step 8000/16000 loss 0.06\n") and "--steps" in log  # the new run's refusal follows
