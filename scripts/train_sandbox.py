@@ -150,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
                                      snapshot_every=args.snapshot_every, resume=args.resume)
     except ResumeError as err:  # raised before anything renders
         parser.error(f"--resume: {err}")
+    except FileExistsError as err:  # the run's renders file is taken by another file: raised before rendering
+        parser.error(f"--snapshot-every: {err}")
     print(f"done after {time.time() - t0:.0f} s; final loss {summary['final_loss']:.4f}, held-out AbsRel {summary['val_abs_rel']:.3f}, "
           f"delta1 {summary['val_delta1']:.3f}")
     return 0

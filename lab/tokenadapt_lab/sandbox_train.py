@@ -32,7 +32,7 @@ from tokenadapt.synthetic.sandbox import (
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
 __all__ = ["PRECISIONS", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig", "checkpoint_path", "fit",
-           "load_checkpoint", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
+           "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
@@ -137,9 +137,11 @@ def train_sandbox(
             learned if stopped, and one run shows the scores along its schedule (mid-schedule weights are not
             those of a shorter run: the learning rate has not decayed yet). Each snapshot also replaces the run's
             checkpoint ``NAME.resume.safetensors`` (``checkpoint_path``: full-precision weights, optimiser and batch
-            generator), which is removed once ``out`` is written.
+            generator), which is removed once ``out`` is written; so are the training renders such a run keeps in
+            ``NAME.renders.safetensors`` (``renders_path``; 50 kB an image at 64 px) for a resume to load.
         resume: go on from ``checkpoint_path(out)`` when it exists (else start at step 0, and say so): the
-            training set is rendered again, and the run continues exactly as if it had never stopped. The
+            training set is loaded from ``renders_path(out)`` when that file holds it (else rendered again), and
+            the run continues exactly as if it had never stopped. The
             checkpoint must come from the same recipe ``cfg``; a different one raises ``ResumeError`` before
             anything renders.
 
@@ -160,10 +162,15 @@ def train_sandbox(
         log(f"no checkpoint at {ckpt}; starting at step 0")
     torch.manual_seed(cfg.seed)
     t0 = time.time() - (start.seconds if start is not None else 0.0)
-    train = training_set(cfg).stack(progress=progress)
+    clock = time.time()
+    if snapshot_every:  # a run that can be resumed keeps its renders until it ends, so a resume need not redo them
+        train, loaded = training_set(cfg).stack_cached(renders_path(path), progress=progress)
+    else:
+        train, loaded = training_set(cfg).stack(progress=progress), False
     val = training_set(cfg, "val").stack()
-    log(f"rendered {cfg.train_images} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} "
-        f"in {time.time() - t0:.0f} s")
+    how = f"loaded {cfg.train_images} training renders from {renders_path(path)}" if loaded else (
+        f"rendered {cfg.train_images}")
+    log(f"{how} + {cfg.val_images} pinhole images of {cfg.families or ('room', 'street')} in {time.time() - clock:.0f} s")
 
     def summary_of(model: SandboxDepthModel, running: float | None) -> dict[str, Any]:
         scores = evaluate(model, val, target=cfg.target)
@@ -191,6 +198,7 @@ def train_sandbox(
     log(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     if ckpt.is_file():
         ckpt.unlink()  # the run is complete: its checkpoint (3x the model's size) has served
+    renders_path(path).unlink(missing_ok=True)  # and its renders (50 kB an image at 64 px)
     return model, summary
 
 
@@ -248,6 +256,13 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.T
     model, optimizer, generator, meta = load_sandbox_checkpoint(path)
     state = FitState(int(meta["step"]), json.loads(meta["running"]), optimizer, generator, json.loads(meta["seconds"]))
     return json.loads(meta["recipe"]), model, state
+
+
+def renders_path(out: str | Path) -> Path:
+    """The training renders ``train_sandbox(out=out, snapshot_every=...)`` keeps while it runs:
+    ``NAME.renders.safetensors`` (``SyntheticDepthDataset.stack_cached``)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.renders{out.suffix}")
 
 
 def snapshot_path(out: str | Path, step: int) -> Path:

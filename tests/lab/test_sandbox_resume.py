@@ -9,7 +9,13 @@ from safetensors.torch import load_file
 from tokenadapt.synthetic.sandbox import SandboxConfig, load_sandbox_model
 from tokenadapt_lab import sandbox_train
 from tokenadapt_lab.augment import AugmentConfig
-from tokenadapt_lab.sandbox_train import SandboxTrainConfig, checkpoint_path, load_checkpoint, train_sandbox
+from tokenadapt_lab.sandbox_train import (
+    SandboxTrainConfig,
+    checkpoint_path,
+    load_checkpoint,
+    renders_path,
+    train_sandbox,
+)
 
 CFG = SandboxTrainConfig(train_images=8, val_images=4, steps=6, batch_size=2, warmup=2, log_every=3,
                          augment=AugmentConfig(), families=("room", "clutter"),
@@ -39,17 +45,19 @@ def test_a_stopped_run_resumed_writes_the_weights_of_an_uninterrupted_one(tmp_pa
         _stop_after_first_checkpoint(patch)
         with pytest.raises(Stop):
             train_sandbox(cfg, progress=False, log=lambda m: None, out=out, snapshot_every=3)
-    assert checkpoint_path(out).is_file() and not out.exists()
+    assert checkpoint_path(out).is_file() and renders_path(out).is_file() and not out.exists()
     recipe, weights, state = load_checkpoint(checkpoint_path(out))
     assert state.step == 3 and recipe["steps"] == 6 and weights["pos_embed"].dtype == torch.float32
     assert state.optimizer["state"]
     lines = []
     resumed, summary = train_sandbox(cfg, progress=False, log=lines.append, out=out, snapshot_every=3, resume=True)
     assert any("resuming" in line and "step 3 of 6" in line for line in lines)
+    assert any(line.startswith(f"loaded 8 training renders from {renders_path(out)}") for line in lines)
     a, b = load_file(str(tmp_path / "a.safetensors")), load_file(str(out))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert all(torch.equal(p, q) for p, q in zip(whole.state_dict().values(), resumed.state_dict().values()))
     assert not checkpoint_path(out).exists() and not checkpoint_path(tmp_path / "a.safetensors").exists()
+    assert not renders_path(out).exists() and not renders_path(tmp_path / "a.safetensors").exists()
     assert summary["train_seconds"] > 0
 
 
@@ -126,3 +134,15 @@ def test_a_truncated_checkpoint_is_refused_before_rendering_and_left_as_it_was(t
     with pytest.raises(sandbox_train.ResumeError, match=r"s.resume.safetensors is not a readable safetensors file"):
         train_sandbox(CFG, progress=False, log=lambda _: None, out=out, resume=True)
     assert ckpt.read_bytes() == cut
+
+
+def test_the_script_leaves_a_foreign_file_at_the_renders_path_alone_without_a_traceback(tmp_path, capsys, load_script):
+    out = tmp_path / "s.safetensors"
+    renders_path(out).write_bytes(b"not renders")
+    argv = ["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
+            "--snapshot-every", "2", "--out", str(out)]
+    with pytest.raises(SystemExit) as info:
+        load_script("train_sandbox").main(argv)
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "not a readable renders file" in err and "Traceback" not in err
+    assert renders_path(out).read_bytes() == b"not renders" and not out.exists()

@@ -85,3 +85,57 @@ def test_stack_of_chosen_indices_equals_those_rows_of_the_whole_stack():
     whole, some = data.stack(), data.stack(indices=[4, 1])
     for key in ("image", "depth", "raydist", "valid"):
         assert torch.equal(some[key], whole[key][[4, 1]]), key
+
+
+def _small(seed: int = 3, n: int = 10) -> SyntheticDepthDataset:
+    from tokenadapt.fisheye import Pinhole
+
+    return SyntheticDepthDataset("mixed", Pinhole.from_fov(70, 16, 16), n, seed=seed, families=("room", "clutter"))
+
+
+def test_stack_cached_renders_once_then_loads_rendering_only_its_spot_checks(tmp_path, monkeypatch):
+    path = tmp_path / "sub" / "r.safetensors"
+    first, loaded = _small().stack_cached(path)
+    assert not loaded and path.is_file()
+    data = _small()
+    rendered = []
+    real = data._stack
+    monkeypatch.setattr(data, "_stack", lambda progress, items: rendered.append(list(items)) or real(progress, items))
+    again, loaded = data.stack_cached(path)
+    assert loaded and all(torch.equal(again[k], first[k]) for k in first)
+    assert len(rendered) == 1 and len(rendered[0]) == 8 and rendered[0][0] == 0 and rendered[0][-1] == 9
+
+
+@pytest.mark.parametrize("other", ["another seed", "another size", "same metadata, other bytes"])
+def test_stack_cached_replaces_renders_of_another_set(tmp_path, other):
+    from safetensors.torch import load_file, save_file
+
+    path = tmp_path / "r.safetensors"
+    if other == "same metadata, other bytes":  # e.g. another camera, or another renderer version
+        _small().stack_cached(path)
+        from safetensors import safe_open
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata()
+        tensors = load_file(str(path))
+        tensors["image"][-1] = 255 - tensors["image"][-1]
+        save_file(tensors, str(path), metadata=meta)
+    else:
+        (_small(seed=4) if other == "another seed" else _small(n=6)).stack_cached(path)
+    stacked, loaded = _small().stack_cached(path)
+    assert not loaded and torch.equal(load_file(str(path))["image"], stacked["image"])
+    assert torch.equal(stacked["image"], _small().stack()["image"])
+
+
+@pytest.mark.parametrize("content", ["not safetensors", "safetensors of another kind"])
+def test_stack_cached_leaves_a_file_that_is_not_renders_alone(tmp_path, content):
+    from safetensors.torch import save_file
+
+    path = tmp_path / "r.safetensors"
+    if content == "not safetensors":
+        path.write_bytes(b"someone's notes")
+    else:
+        save_file({"w": torch.zeros(2)}, str(path), metadata={"format": "pt"})
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError, match="r.safetensors.*remove it"):
+        _small().stack_cached(path)
+    assert path.read_bytes() == before

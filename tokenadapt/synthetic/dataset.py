@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import torch
 from torch.utils.data import Dataset
@@ -10,7 +12,11 @@ from torch.utils.data import Dataset
 from tokenadapt.synthetic.raycast import camera_rays, render
 from tokenadapt.synthetic.scenes import FAMILIES, sample_scene
 
-__all__ = ["CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole"]
+__all__ = ["RENDERS_FORMAT", "CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole"]
+
+RENDERS_FORMAT = "tokenadapt.renders"
+"""The ``format`` metadata of a file ``SyntheticDepthDataset.stack_cached`` writes."""
+_CHECKED = 8  # items re-rendered to confirm that a renders file holds this dataset
 
 CameraSpec = object | Callable[[torch.Generator], object]
 """A ``tokenadapt.fisheye`` camera, or a function that draws one from a generator."""
@@ -148,3 +154,52 @@ class SyntheticDepthDataset(Dataset):
                 out[key].append(item[key])
         return {k: torch.stack(v) if v else torch.empty(0) for k, v in out.items()}
 
+
+    def stack_cached(self, path: str | Path, progress: bool = False) -> tuple[dict[str, torch.Tensor], bool]:
+        """``stack()`` of the whole set, kept in safetensors file ``path``: ``(stacked, loaded)``.
+
+        The file is loaded (``loaded`` True) when it holds this set: the same family, families, size and seed, and
+        8 items spread over it re-render to the same bytes (which also catches another camera or another
+        renderer version). Otherwise the set is rendered and written to ``path`` atomically, replacing what was
+        there. At 64 x 64 an item takes about 50 kB (48,000 items: 2.4 GB). Loading never executes code.
+
+        Raises:
+            FileExistsError: ``path`` is something other than a renders file (unreadable, or safetensors of another
+                kind); it is left as it is.
+        """
+        from safetensors import SafetensorError, safe_open
+        from safetensors.torch import load_file, save
+
+        from tokenadapt._atomic import atomic_write
+
+        path = Path(path)
+        meta = {"format": RENDERS_FORMAT, "family": self.family, "families": json.dumps(list(self.families)),
+                "n": str(self.n), "seed": str(self.seed)}
+        if path.exists():
+            try:
+                with safe_open(str(path), framework="pt") as fh:
+                    saved = fh.metadata() or {}
+            except (SafetensorError, OSError) as err:
+                raise FileExistsError(f"{path} exists and is not a readable renders file ({err}); it is not replaced "
+                                      "in case it is yours: remove it, or keep the renders elsewhere") from None
+            if saved.get("format") != RENDERS_FORMAT:
+                raise FileExistsError(f"{path} is a safetensors file of another kind (format "
+                                      f"{saved.get('format')!r}, not {RENDERS_FORMAT!r}); it is not replaced: remove "
+                                      "it, or keep the renders elsewhere")
+            stacked = load_file(str(path)) if saved == meta else None  # renders of another set are replaced
+            if stacked is not None and self._holds(stacked):
+                return stacked, True
+        stacked = self.stack(progress)
+        blob = save(stacked, metadata=meta)
+        atomic_write(path, lambda f: f.write(blob), mkdir=True)
+        return stacked, False
+
+    def _holds(self, stacked: dict[str, torch.Tensor]) -> bool:
+        """Whether ``stacked`` has this set's shapes and ``_CHECKED`` items spread over it re-render identically."""
+        if set(stacked) != {"image", "depth", "raydist", "valid"} or any(len(v) != self.n for v in stacked.values()):
+            return False
+        if self.n == 0:
+            return True
+        items = sorted({round(k * (self.n - 1) / max(_CHECKED - 1, 1)) for k in range(_CHECKED)})
+        fresh = self.stack(indices=items)
+        return all(torch.equal(fresh[k], stacked[k][items]) for k in fresh)
