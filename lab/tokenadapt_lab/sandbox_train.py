@@ -32,7 +32,8 @@ from tokenadapt.synthetic.sandbox import (
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
 __all__ = ["PRECISIONS", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig", "checkpoint_path", "fit",
-           "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox", "training_set"]
+           "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox",
+           "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""

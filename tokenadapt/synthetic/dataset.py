@@ -154,7 +154,6 @@ class SyntheticDepthDataset(Dataset):
                 out[key].append(item[key])
         return {k: torch.stack(v) if v else torch.empty(0) for k, v in out.items()}
 
-
     def stack_cached(self, path: str | Path, progress: bool = False) -> tuple[dict[str, torch.Tensor], bool]:
         """``stack()`` of the whole set, kept in safetensors file ``path``: ``(stacked, loaded)``.
 
