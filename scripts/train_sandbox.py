@@ -1,11 +1,13 @@
 """Train the sandbox depth model on pinhole renders and write its safetensors weights.
 
     python scripts/train_sandbox.py            # the shipped recipe (36 min on one shared CPU core)
+    python scripts/train_sandbox.py --recipe zero-shot --out zs.safetensors --snapshot-every 2000 --resume
     python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
     python scripts/train_sandbox.py ... --snapshot-every 2000 --resume   # go on from the last snapshot, exactly
 
-The recipe is ``tokenadapt_lab.sandbox_train.SandboxTrainConfig``; with the defaults and ``--threads 1``
-this reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
+``--recipe`` picks a named recipe (``tokenadapt_lab.sandbox_train.RECIPES``) and every other flag replaces
+one of its options; the default is the shipped weights' recipe, so with no flags but ``--threads 1`` this
+reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
 """
 
 from __future__ import annotations
@@ -21,12 +23,16 @@ import torch
 from tokenadapt.synthetic import families_except, family_names
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
-from tokenadapt_lab.sandbox_train import PRECISIONS, TARGETS, ResumeError, SandboxTrainConfig, train_sandbox
+from tokenadapt_lab.sandbox_train import PRECISIONS, RECIPES, SHIPPED_RECIPE, TARGETS, ResumeError, train_sandbox
 
 
 def main(argv: list[str] | None = None) -> int:
-    defaults = SandboxTrainConfig()
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    recipe = argparse.ArgumentParser(add_help=False)
+    recipe.add_argument("--recipe", choices=tuple(RECIPES), default=SHIPPED_RECIPE,
+                        help="the named recipe the other flags change (default %(default)s: the shipped weights')")
+    defaults = RECIPES[recipe.parse_known_args(argv)[0].recipe]  # the other flags' defaults are this recipe's
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     parents=[recipe])
     parser.add_argument("--steps", type=int, default=defaults.steps, help="optimizer steps (default %(default)s)")
     parser.add_argument("--train-images", type=int, default=defaults.train_images, help="renders in the fixed training set")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -35,19 +41,20 @@ def main(argv: list[str] | None = None) -> int:
                         help="linear warm-up steps before the cosine decay (default %(default)s)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--families", nargs="+", default=None,
-                        help="scene families to train on (default: room street); 'all' for every registered family")
+                        help="scene families to train on (default: the recipe's; 'first': room street); 'all' for every "
+                             "registered family")
     parser.add_argument("--hold-out", nargs="+", default=None, metavar="FAMILY",
                         help="train on every family but these (leave-one-family-out)")
     parser.add_argument("--fov-range", type=float, nargs=2, default=defaults.pinhole_fov_range, metavar=("LOW", "HIGH"),
                         help="pinhole horizontal FOV range in degrees (default %(default)s)")
-    parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the shipped model's)")
-    parser.add_argument("--depth", type=int, default=None, help="ViT blocks (default: the shipped model's)")
+    parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the recipe's)")
+    parser.add_argument("--depth", type=int, default=None, help="ViT blocks (default: the recipe's)")
     parser.add_argument("--heads", type=int, default=None, help="attention heads")
     parser.add_argument("--patch-size", type=int, default=None,
-                        help="ViT patch side in pixels (default: the shipped model's 8, an 8x8 token grid at 64 px)")
-    parser.add_argument("--features", type=int, default=None, help="DPT decoder width (default: the shipped model's)")
+                        help="ViT patch side in pixels (default: the recipe's; 'first': 8, an 8x8 token grid at 64 px)")
+    parser.add_argument("--features", type=int, default=None, help="DPT decoder width (default: the recipe's)")
     parser.add_argument("--stem", choices=("patch", "conv", "hybrid"), default=None,
-                        help="patch projection (ViT, the shipped model's), a convolutional stem that also feeds the "
+                        help="patch projection (ViT, the 'first' recipe's), a convolutional stem that also feeds the "
                              "decoder's finest stage, or 'hybrid': a convolutional encoder at strides 1, 2, 4 whose maps "
                              "feed the decoder stages of those strides (DPT-Hybrid with U-Net skips; patch size 8)")
     parser.add_argument("--stem-widths", type=int, nargs="+", default=None, metavar="W",
@@ -59,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                              "upsamples the stride-2 prediction, as DPT's head does (patch 16: 1.45x fewer FLOPs per step, "
                              "benchmarks/train_precision.py)")
     parser.add_argument("--decoder", choices=("dpt", "unet"), default=None,
-                        help="DPT's fusion decoder (the shipped model's), or 'unet': with --stem hybrid, a U-Net up path "
+                        help="DPT's fusion decoder (the 'first' recipe's), or 'unet': with --stem hybrid, a U-Net up path "
                              "over the encoder's stride-4, -2, -1 maps (TransUNet's layout)")
     parser.add_argument("--no-pos-embed", action="store_true",
                         help="no learned position embedding (--stem conv or hybrid: position comes from the stem's padding)")
@@ -86,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--patch-size {args.patch_size}; expected a divisor of the {defaults.model.img_size}-pixel "
                      "training images (e.g. 4 or 8)")
     if args.stem == "hybrid" and (args.patch_size or defaults.model.patch_size) not in (
-            (8, 16) if args.decoder == "unet" else (8,)):
+            (8, 16) if (args.decoder or defaults.model.decoder) == "unet" else (8,)):
         parser.error(f"--stem hybrid with --patch-size {args.patch_size}; its encoder has stages at strides 1, 2 and 4 "
                      "before stride-8 tokens, so use --patch-size 8 (the default), or 16 with --decoder unet")
     for name in ("steps", "train_images", "batch_size", "threads"):
@@ -105,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, AssertionError) as err:
         parser.error(f"--device {args.device}: {str(err).splitlines()[0]}; use cpu, or a device this machine has")
     torch.set_num_threads(args.threads)
-    families = None
+    families = defaults.families
     if args.hold_out:
         families = families_except(args.hold_out)
     elif args.families:
@@ -143,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = dataclasses.replace(defaults, steps=args.steps, train_images=args.train_images,
                               batch_size=args.batch_size, lr=args.lr, warmup=args.warmup, seed=args.seed, families=families,
                               pinhole_fov_range=tuple(args.fov_range), model=model,
-                              augment=AugmentConfig() if args.augment else None, precision=args.precision, target=args.target)
+                              augment=AugmentConfig() if args.augment else defaults.augment, precision=args.precision, target=args.target)
     t0 = time.time()
     try:
         _, summary = train_sandbox(cfg, log=lambda msg: print(msg, flush=True), out=args.out, device=device,

@@ -31,9 +31,9 @@ from tokenadapt.synthetic.sandbox import (
 )
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
-__all__ = ["PRECISIONS", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig", "checkpoint_path", "fit",
-           "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path", "train_sandbox",
-           "training_set"]
+__all__ = ["PRECISIONS", "RECIPES", "SHIPPED_RECIPE", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig",
+           "checkpoint_path", "fit", "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path",
+           "train_sandbox", "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
@@ -75,6 +75,23 @@ class SandboxTrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+RECIPES: dict[str, SandboxTrainConfig] = {
+    # rooms and streets, 50-80 deg pinholes, a patch-projection ViT + DPT (4.8 M): the first sandbox. It learned its
+    # generator: on rooms of an independent renderer it scores no better than an image-independent prior.
+    "first": SandboxTrainConfig(),
+    # every family, 40-100 deg pinholes, a stride-16 hybrid ViT with a U-Net decoder (2.89 M), bf16: the recipe that
+    # passes the zero-shot bar on held-out families (benchmarks/lofo.py; about 2.5 h on one shared CPU core)
+    "zero-shot": SandboxTrainConfig(
+        train_images=48000, families=("room", "street", "shaped_room", "corridor", "clutter", "terrain", "town", "tabletop"),
+        pinhole_fov_range=(40.0, 100.0), steps=16000, precision="bf16",
+        model=SandboxConfig(patch_size=16, embed_dim=128, num_heads=2, stem="hybrid", stem_widths=(24, 48, 96, 96),
+                            decoder="unet")),
+}
+"""Named training recipes; ``scripts/train_sandbox.py --recipe NAME`` starts from one (its flags replace options)."""
+SHIPPED_RECIPE = "first"
+"""The recipe of the shipped weights (``default_weights_path()``): what ``train_sandbox()`` trains without a config."""
 
 
 @dataclass
@@ -125,7 +142,7 @@ def train_sandbox(
     """Train a sandbox model from scratch with recipe ``cfg`` and save it (atomically).
 
     Args:
-        cfg: the recipe.
+        cfg: the recipe; ``None``: the shipped weights' (``RECIPES[SHIPPED_RECIPE]``).
         log: where progress lines go.
         progress: show a progress bar while rendering the training set.
         out: weights file to write; ``None`` means ``default_weights_path()``, so a first use
@@ -150,7 +167,7 @@ def train_sandbox(
         ``(model, summary)``: the model in eval mode and the JSON-serialisable summary (final
         loss, held-out AbsRel / delta1, wall time, recipe) also stored in the file's metadata.
     """
-    cfg = cfg if cfg is not None else SandboxTrainConfig()
+    cfg = cfg if cfg is not None else RECIPES[SHIPPED_RECIPE]
     if snapshot_every < 0:
         raise ValueError(f"snapshot_every={snapshot_every}; expected 0 (no snapshots) or a positive step count")
     path = Path(out if out is not None else default_weights_path())

@@ -104,3 +104,28 @@ def test_a_stride_2_stem_is_recorded(tmp_path, load_script):
                                               "--out", str(out)]) == 0
     config = load_sandbox_model(out).config
     assert (config.stem_stride, config.stem_widths, config.patch_size) == (2, (8, 16, 24), 16)
+
+
+def test_a_named_recipe_sets_the_defaults_and_flags_replace_its_options(tmp_path, load_script):
+    import dataclasses
+
+    from tokenadapt.synthetic import family_names
+    from tokenadapt_lab.sandbox_train import RECIPES
+
+    zero_shot = RECIPES["zero-shot"]
+    assert zero_shot.families == family_names() and zero_shot.model.stem == "hybrid"
+    out = tmp_path / "z.safetensors"
+    assert load_script("train_sandbox").main(["--recipe", "zero-shot", "--stem", "hybrid", "--steps", "1", "--train-images", "4",
+                                              "--hold-out", "terrain", "--out", str(out)]) == 0
+    with safe_open(str(out), "pt") as fh:
+        recipe = json.loads(fh.metadata()["extra"])["recipe"]
+    expected = dataclasses.replace(zero_shot, steps=1, train_images=4,
+                                   families=tuple(f for f in family_names() if f != "terrain"))
+    assert recipe == json.loads(json.dumps(expected.to_dict()))  # every other option is the recipe's
+
+
+def test_an_unknown_recipe_is_refused(tmp_path, capsys, load_script):
+    with pytest.raises(SystemExit) as info:
+        load_script("train_sandbox").main(["--recipe", "best", "--out", str(tmp_path / "s.safetensors")])
+    assert info.value.code == 2 and "--recipe: invalid choice: 'best'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
