@@ -112,12 +112,10 @@ def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> d
 
 def recorded_training_set(weights: str):
     """The training set (a ``SyntheticDepthDataset``) recorded in a sandbox weights file's recipe."""
-    from safetensors import safe_open
-
+    from tokenadapt.synthetic import sandbox_metadata
     from tokenadapt_lab.sandbox_train import training_set
 
-    with safe_open(str(weights), framework="pt") as fh:
-        recipe = json.loads((fh.metadata() or {}).get("extra", "{}")).get("recipe")
+    recipe = sandbox_metadata(weights).get("recipe")
     if not recipe:
         raise SystemExit(f"{weights} records no training recipe; --training-set needs a file written by "
                          "scripts/train_sandbox.py")

@@ -13,21 +13,13 @@ GroupNorm, so there are no batch statistics to recompute after averaging; a mode
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model, save_sandbox_model
-
-
-def _extra(path: Path) -> dict[str, Any]:
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as fh:
-        return json.loads((fh.metadata() or {}).get("extra", "{}"))
+from tokenadapt.synthetic.sandbox import SandboxDepthModel, load_sandbox_model, sandbox_metadata, save_sandbox_model
 
 
 def average(paths: list[Path]) -> tuple[SandboxDepthModel, dict[str, Any]]:
@@ -54,7 +46,7 @@ def average(paths: list[Path]) -> tuple[SandboxDepthModel, dict[str, Any]]:
             for k, v in states[0].items()}
     out = SandboxDepthModel(models[0].config)
     out.load_state_dict(mean)
-    extras = [_extra(p) for p in paths]
+    extras = [sandbox_metadata(p) for p in paths]
     meta = {"averaged": [str(p) for p in paths], "snapshot_steps": [e.get("snapshot_step") for e in extras],
             "recipe": extras[-1].get("recipe")}
     return out.eval(), meta

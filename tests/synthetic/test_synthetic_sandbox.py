@@ -283,3 +283,19 @@ def test_a_truncated_or_foreign_weights_file_is_refused_naming_it(tmp_path):
         with pytest.raises(ValueError, match=rf"{name} is not a readable safetensors file.*expected a sandbox model"):
             load_sandbox_model(path)
         assert path.read_bytes() == content
+
+
+def test_metadata_reads_what_the_file_records_and_refuses_other_files(tmp_path):
+    from safetensors.torch import save_file
+
+    from tokenadapt.synthetic import sandbox_metadata
+
+    path = save_sandbox_model(SandboxDepthModel(TINY), tmp_path / "m.safetensors", extra={"recipe": {"steps": 3}})
+    assert sandbox_metadata(path) == {"recipe": {"steps": 3}}
+    bare = save_sandbox_model(SandboxDepthModel(TINY), tmp_path / "bare.safetensors")
+    assert sandbox_metadata(bare) == {}
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"), metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="is not a tokenadapt sandbox model"):
+        sandbox_metadata(tmp_path / "other.safetensors")
+    with pytest.raises(FileNotFoundError, match="train_sandbox.py"):
+        sandbox_metadata(tmp_path / "missing.safetensors")

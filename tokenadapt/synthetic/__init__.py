@@ -21,6 +21,7 @@ from tokenadapt.synthetic.sandbox import (
     SandboxDepthModel,
     default_weights_path,
     load_sandbox_model,
+    sandbox_metadata,
     save_sandbox_model,
 )
 from tokenadapt.synthetic.scenes import (
@@ -60,6 +61,7 @@ __all__ = [
     "sample_room",
     "sample_scene",
     "sample_street",
+    "sandbox_metadata",
     "save_sandbox_model",
     "texture_bank",
 ]

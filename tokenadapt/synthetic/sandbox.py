@@ -31,7 +31,7 @@ from tokenadapt._version import __version__
 from tokenadapt.backends.registry import BlockSpec
 
 __all__ = ["CHECKPOINT_FORMAT", "SandboxConfig", "SandboxDepthModel", "default_weights_path", "load_sandbox_checkpoint",
-           "load_sandbox_model", "save_sandbox_checkpoint", "save_sandbox_model"]
+           "load_sandbox_model", "sandbox_metadata", "save_sandbox_checkpoint", "save_sandbox_model"]
 
 
 @dataclass(frozen=True)
@@ -425,24 +425,47 @@ def load_sandbox_model(path: str | Path | None = None, device=None) -> SandboxDe
         ValueError: the file is not a sandbox model (truncated, or another kind of file).
     """
     path = Path(path) if path is not None else default_weights_path()
+    from safetensors.torch import load_file
+
+    model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(_model_metadata(path)["config"])))
+    with _readable(path, "sandbox model"):
+        stored = load_file(str(path))
+    state = {k: v.float() if v.is_floating_point() else v for k, v in stored.items()}
+    model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+def sandbox_metadata(path: str | Path | None = None) -> dict[str, Any]:
+    """The facts a sandbox weights file records beside its config (``save_sandbox_model``'s ``extra``: the
+    training recipe, final loss, held-out scores, ...), without loading its tensors; ``{}`` when it records none.
+
+    Args:
+        path: a file written by ``save_sandbox_model``; ``None`` means ``default_weights_path()``.
+
+    Raises:
+        FileNotFoundError, ValueError: as ``load_sandbox_model``.
+    """
+    path = Path(path) if path is not None else default_weights_path()
+    extra = json.loads(_model_metadata(path).get("extra", "{}"))
+    if not isinstance(extra, dict):
+        raise ValueError(f"{path} records extra={extra!r}; expected a JSON object (a file save_sandbox_model wrote)")
+    return extra
+
+
+def _model_metadata(path: Path) -> dict[str, str]:
+    """``path``'s safetensors metadata, checked to be a sandbox model's."""
     if not path.is_file():
         raise FileNotFoundError(
             f"no sandbox weights at {path}; train them with `python scripts/train_sandbox.py` "
             "or pass the path of a trained file"
         )
     from safetensors import safe_open
-    from safetensors.torch import load_file
 
     with _readable(path, "sandbox model"), safe_open(str(path), framework="pt") as fh:
         meta = fh.metadata() or {}
     if meta.get("format") != "tokenadapt.sandbox" or "config" not in meta:
         raise ValueError(f"{path} is not a tokenadapt sandbox model (metadata {sorted(meta)}); expected 'format' and 'config'")
-    model = SandboxDepthModel(SandboxConfig.from_dict(json.loads(meta["config"])))
-    with _readable(path, "sandbox model"):
-        stored = load_file(str(path))
-    state = {k: v.float() if v.is_floating_point() else v for k, v in stored.items()}
-    model.load_state_dict(state)
-    return model.to(device).eval()
+    return meta
 
 
 CHECKPOINT_FORMAT = "tokenadapt.sandbox-checkpoint"
