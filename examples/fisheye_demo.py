@@ -33,14 +33,17 @@ VARIANTS = ("base", "tokens", "rectify", "finetune")
 
 
 def ensure_sandbox(weights: Path | None = None):
-    """The sandbox model at ``weights``, or the shipped one (trained, about 25 CPU minutes, when it is missing)."""
+    """The sandbox model at ``weights``, or the shipped one (trained by its recipe when it is missing: hours on a
+    CPU core, resumable: a run stopped half-way goes on from its last snapshot when the demo runs again)."""
     if weights is not None:
         return load_sandbox_model(weights)
     if not default_weights_path().is_file():
-        from tokenadapt_lab.sandbox_train import train_sandbox
+        from tokenadapt_lab.sandbox_train import RECIPES, SHIPPED_RECIPE, train_sandbox
 
-        print("no sandbox weights found: training them once (this is the slow part)")
-        train_sandbox()
+        recipe = RECIPES[SHIPPED_RECIPE]
+        print(f"no sandbox weights found: training them once ({recipe.steps} steps of recipe {SHIPPED_RECIPE!r}, the "
+              "slow part; stopped, it resumes from its last snapshot)")
+        train_sandbox(recipe, snapshot_every=max(1, recipe.steps // 8), resume=True)
     return load_sandbox_model()
 
 

@@ -38,3 +38,26 @@ def test_unreadable_weights_are_a_usage_error_before_anything_is_written(tmp_pat
     assert info.value.code == 2 and message in err and str(weights) in err and "Traceback" not in err
     assert not out.exists()
     assert content is None or weights.read_bytes() == content
+
+
+def test_missing_shipped_weights_are_trained_once_by_the_shipped_recipe_resumably(tmp_path, demo, monkeypatch):
+    import tokenadapt.synthetic.sandbox as sandbox
+    import tokenadapt_lab.sandbox_train as sandbox_train
+
+    shipped = tmp_path / "weights" / "sandbox.safetensors"
+    config = SandboxConfig(img_size=32, embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8)
+    calls = []
+
+    def train(cfg, **kwargs):  # stands in for hours of training: records the call, writes a tiny model
+        calls.append((cfg, kwargs))
+        shipped.parent.mkdir()
+        save_sandbox_model(SandboxDepthModel(config), shipped)
+
+    monkeypatch.setattr(sandbox, "default_weights_path", lambda: shipped)
+    monkeypatch.setattr(demo, "default_weights_path", lambda: shipped)
+    monkeypatch.setattr(sandbox_train, "train_sandbox", train)
+    assert demo.ensure_sandbox().config == config
+    assert demo.ensure_sandbox().config == config  # the second call loads what the first trained
+    (cfg, kwargs), = calls
+    assert cfg == sandbox_train.RECIPES[sandbox_train.SHIPPED_RECIPE]
+    assert kwargs["resume"] is True and 0 < kwargs["snapshot_every"] < cfg.steps
