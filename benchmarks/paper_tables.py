@@ -91,17 +91,28 @@ def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
     return text if text == "n/a" else text + " %"
 
 
-def report(raw: dict, args, cfg, seconds: float, share: float) -> str:
+def sandbox_name(model) -> str:
+    """What the tables ran on, e.g. ``2.89M sandbox (hybrid ViT, patch 16, U-Net decoder)``."""
+    c = model.config
+    stem = {"patch": "ViT", "conv": "ViT with a convolutional stem", "hybrid": "hybrid ViT"}[c.stem]
+    decoder = {"dpt": "DPT decoder", "unet": "U-Net decoder"}[c.decoder]
+    return f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M sandbox ({stem}, patch {c.patch_size}, {decoder})"
+
+
+def report(raw: dict, args, cfg, seconds: float, model) -> str:
     seeds = list(raw)
+    share = ex.parameter_share(model, cfg)
     duration = "" if math.isnan(seconds) else f"{seconds / 60:.0f} min. "
-    cmd = f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
+    cmd = (f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
+           f" --train-images {cfg.train_images}" + (f" --weights {args.weights}" if args.weights else ""))
     if args.merge:  # two invocations: the paper's variants, then the knobs merged into the same JSON
         cmd += f" --variants {' '.join(args.variants)} --merge {args.merge}` after the run without `--variants"
     lines = [
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
-        f"Command: `{cmd}` — {len(seeds)} seeds, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
-        f"{duration}Sandbox DPT ({share * 100:.3f}% of its parameters are tokens at m={cfg.m}); "
+        f"Command: `{cmd}` — {len(seeds)} seed{'s' if len(seeds) > 1 else ''}, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
+        f"{duration}{sandbox_name(model)}, weights `{args.weights or 'shipped'}` ({share * 100:.3f}% of its parameters are "
+        f"tokens at m={cfg.m}); "
         f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
         f"{cfg.source_fov}°); {cfg.test_images} held-out renders per family and camera; {cfg.steps} steps at batch "
         f"{cfg.batch_size}; tokens Adam lr {cfg.lr}, fine-tuning lr {cfg.finetune_lr}. Metrics: AbsRel / δ1 after "
@@ -186,7 +197,7 @@ def main() -> None:
             print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
             raw = {seed: rows for seed, rows in raw.items() if seed not in incomplete}
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-        Path(args.out).write_text(report(raw, args, cfg, float("nan"), ex.parameter_share(load_sandbox_model(args.weights), cfg)))
+        Path(args.out).write_text(report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights)))
         return
 
     started = time.perf_counter()
@@ -210,7 +221,7 @@ def main() -> None:
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
             json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
     cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-    text = report(raw, args, cfg, time.perf_counter() - started, ex.parameter_share(model, cfg))
+    text = report(raw, args, cfg, time.perf_counter() - started, model)
     Path(args.out).write_text(text)
     print(text)
 

@@ -17,7 +17,7 @@ def test_runs_reports_and_resumes_without_rendering_complete_seeds(tmp_path, mon
     raw = json.loads(out.with_suffix(".json").read_text())
     assert set(raw) == {"0"} and set(raw["0"]) == set(ALL)
     text = out.read_text()
-    assert "## Table 1" in text and "--seeds 0 " in text
+    assert "## Table 1" in text and "--seeds 0 " in text and "--train-images 16" in text and "weights `shipped`" in text
 
     renders = []
     original = paper_tables.ex.make_train_set
@@ -27,3 +27,13 @@ def test_runs_reports_and_resumes_without_rendering_complete_seeds(tmp_path, mon
     assert renders == []  # seed 0 was complete: neither rendered nor trained again
     assert json.loads(out.with_suffix(".json").read_text()) == raw
     assert "## Table 1" in out.read_text()  # the report is written again from what was there
+
+
+def test_the_report_names_the_sandbox_it_ran_on():
+    from tokenadapt.synthetic.sandbox import SandboxConfig, SandboxDepthModel
+
+    unet = SandboxDepthModel(SandboxConfig(img_size=32, embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8,
+                                           stem="hybrid", decoder="unet", patch_size=16, stem_widths=(4, 8, 8, 8)))
+    assert paper_tables.sandbox_name(unet).endswith("M sandbox (hybrid ViT, patch 16, U-Net decoder)")
+    vit = SandboxDepthModel(SandboxConfig(img_size=32, embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8))
+    assert paper_tables.sandbox_name(vit).endswith("M sandbox (ViT, patch 8, DPT decoder)")
