@@ -167,7 +167,15 @@ def _lora(model: nn.Module, rank: int) -> Trainable:
 
 
 def _in_place(model: nn.Module, decoder_only: bool) -> Trainable:
-    params = [p for n, p in model.named_parameters() if not (decoder_only and n.split(".")[0] in _ENCODER)]
+    return _only(model, lambda top: not (decoder_only and top in _ENCODER))
+
+
+def _only(model: nn.Module, trains: Callable[[str], bool]) -> Trainable:
+    """The model's own weights whose top-level module name ``trains`` accepts, trained in place (not switchable)."""
+    params = [p for n, p in model.named_parameters() if trains(n.split(".")[0])]
+    if not params:
+        raise ValueError(f"no parameters of {type(model).__name__} to train; its top-level modules are "
+                         f"{sorted({n.split('.')[0] for n, _ in model.named_parameters()})}")
     for p in model.parameters():
         p.requires_grad_(False)
     for p in params:
@@ -195,6 +203,10 @@ ADAPTERS: dict[str, tuple[str, Callable[[nn.Module], Trainable]]] = {
     "tokens m=8 + decoder affine (switchable)": ("tokens", lambda m: _switchable_decoder(m, "affine", True)),
     "tokens m=8 + decoder LoRA r=4 (switchable)": ("lora", lambda m: _switchable_decoder(m, "lora", True)),
     "decoder+head (encoder frozen)": ("decoder", lambda m: _in_place(m, True)),
+    # where the fisheye error can be reached: the ViT alone bounds what any adapter inside it (tokens, LoRA) can do;
+    # the convolutional stem alone (hybrid sandboxes: its maps skip the ViT into the decoder) is the path around it
+    "ViT blocks only (stem, decoder frozen)": ("decoder", lambda m: _only(m, lambda top: top in ("blocks", "pos_embed"))),
+    "patch embedding / conv stem only": ("decoder", lambda m: _only(m, lambda top: top == "patch_embed")),
     "tokens m=8 + decoder+head": ("decoder", lambda m: _tokens_and_decoder(m, 8)),
     "full fine-tuning": ("finetune", lambda m: _in_place(m, False)),
 }

@@ -50,3 +50,18 @@ def test_ground_truth_rows_train_through_the_library_and_match_the_oracle_loss()
     assert torch.equal(item["depth"] > 0, valid) and torch.equal(item["depth"][valid], sets.oracle["raydist"][0][valid])
     pred = torch.rand(1, *valid.shape)
     assert torch.isfinite(fisheye_depth_loss(pred, 1 / item["depth"].clamp_min(1e-6)[None], valid[None], "disparity"))
+
+
+def test_the_vit_only_and_stem_only_rows_train_just_those_parts():
+    from tokenadapt_lab.ladder import ADAPTERS
+
+    config = SandboxConfig(img_size=32, embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8,
+                           stem="hybrid", decoder="unet", patch_size=16, stem_widths=(4, 8, 8, 8))
+    for row, parts in (("ViT blocks only (stem, decoder frozen)", {"blocks", "pos_embed"}),
+                       ("patch embedding / conv stem only", {"patch_embed"})):
+        model = SandboxDepthModel(config)
+        trainable = ADAPTERS[row][1](model)
+        trained = {n.split(".")[0] for n, p in model.named_parameters() if p.requires_grad}
+        assert trained == parts and not trainable.switchable, row
+        assert sum(p.numel() for p in trainable.params) == sum(
+            p.numel() for n, p in model.named_parameters() if n.split(".")[0] in parts)
