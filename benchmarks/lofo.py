@@ -13,7 +13,8 @@ exactly as ``benchmarks/zero_shot.py`` does (ray-distance AbsRel / delta1 after 
 inverse ray distance, against the two image-independent priors fitted on the truth), and with
 ``--reference`` also a model that *did* train on F (the in-distribution reference: how much of
 the prior's margin holding F out costs). A family passes the bar when the model is at or below
-0.8x both priors. The table goes to stdout and ``OUT/lofo.md``, every number to ``OUT/lofo.json``.
+0.8x both priors; each ratio comes with its 95% bootstrap interval over the test images (resampled in pairs), to
+show how clearly. The table goes to stdout and ``OUT/lofo.md``, every number to ``OUT/lofo.json``.
 """
 
 from __future__ import annotations
@@ -92,10 +93,34 @@ def score(families: list[str], out: Path, reference: Path | None, n: int, fov: f
     return results
 
 
+def ratio_interval(model: list[float | None], prior: list[float | None], draws: int = 2000,
+                   seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of ``mean(model) / mean(prior)``, the test images resampled in pairs
+    (``per_image`` AbsRel of ``zero_shot.raydist_scores``; images either left unscored are dropped)."""
+    pairs = torch.tensor([(m, p) for m, p in zip(model, prior, strict=True) if m is not None and p is not None],
+                         dtype=torch.float64)  # (n, 2)
+    if len(pairs) < 2:
+        raise ValueError(f"{len(pairs)} images scored by both; a bootstrap interval needs at least 2")
+    draw = pairs[torch.randint(len(pairs), (draws, len(pairs)), generator=torch.Generator().manual_seed(seed))]
+    ratios = draw[..., 0].mean(1) / draw[..., 1].mean(1)  # (draws,)
+    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+    return lo, hi
+
+
+def _ratio(model: dict, prior: dict) -> str:
+    """``model / prior`` to two decimals, with its bootstrap interval where both record per-image AbsRel."""
+    text = f"{model['abs_rel'] / prior['abs_rel']:.2f}"
+    if model.get("per_image") and prior.get("per_image"):
+        lo, hi = ratio_interval(model["per_image"], prior["per_image"])
+        text += f" ({lo:.2f}-{hi:.2f})"
+    return text
+
+
 def table(results: dict[str, dict]) -> str:
-    """Markdown: per family and lens, AbsRel / delta1 and the ratios to the priors."""
+    """Markdown: per family and lens, AbsRel / delta1 and the ratios to the priors (with 95% bootstrap intervals
+    over the test images)."""
     has_ref = any("reference" in r for lenses in results.values() for r in lenses.values())
-    head = "| held-out family | lens | model | (a) ramp + bowl | (b) mean map | model / (a) | model / (b) | credible |"
+    head = "| held-out family | lens | model | (a) ramp + bowl | (b) mean map | model / (a) (95% interval) | model / (b) (95% interval) | credible |"
     rule = "|---|---|---|---|---|---|---|---|"
     if has_ref:
         head, rule = head + " reference (trained on it) / (a), / (b) |", rule + "---|"
@@ -105,7 +130,7 @@ def table(results: dict[str, dict]) -> str:
             m, a, b = r["model"], r["ramp"], r["mean map"]
             ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
             cells = [family, lens, f"{m['abs_rel']:.3f} / {m['delta1']:.3f}", f"{a['abs_rel']:.3f} / {a['delta1']:.3f}",
-                     f"{b['abs_rel']:.3f} / {b['delta1']:.3f}", f"{ra:.2f}", f"{rb:.2f}",
+                     f"{b['abs_rel']:.3f} / {b['delta1']:.3f}", _ratio(m, a), _ratio(m, b),
                      "yes" if max(ra, rb) <= CREDIBLE else "no"]
             if has_ref:
                 ref = r.get("reference")

@@ -81,7 +81,10 @@ def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor
     rows = score_batch(pred, raydist, mask, output_kind="disparity", gt_kind="raydist", depth="raydist",
                        alignment="scale_shift", angle_bins=(), depth_cap=max_depth)
     scores = mean_scores(rows)
-    return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"]}  # scored images
+    # per_image: each image's AbsRel (None where no pixel was scored), for paired intervals (lofo.py)
+    per_image = [r["abs_rel"] if r.get("scored", True) and r["valid_pixels"] > 0 else None for r in rows]
+    return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"],  # scored images
+            "per_image": per_image}
 
 
 def jittered_renders(family: str, camera, n: int, seed: int, jitter: float) -> dict[str, torch.Tensor]:

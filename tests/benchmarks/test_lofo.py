@@ -61,3 +61,28 @@ def test_a_resumed_run_keeps_the_log_of_its_earlier_steps(tmp_path):
         lofo.main(["--out", str(out), "--families", "room", "--", "--steps", "0"])
     log = (out / "lofo_room.log").read_text()
     assert log.startswith("step 8000/16000 loss 0.06\n") and "--steps" in log  # the new run's refusal follows
+
+
+def test_ratio_intervals_are_paired_over_the_test_images():
+    import torch
+
+    prior = torch.rand(64, generator=torch.Generator().manual_seed(0)).add(0.1).tolist()
+    assert lofo.ratio_interval(prior, prior) == pytest.approx((1.0, 1.0))  # the same images: no spread at all
+    half = [0.5 * p for p in prior]
+    assert lofo.ratio_interval(half, prior) == pytest.approx((0.5, 0.5))
+    noisy = [p * (0.6 + 0.4 * float(u)) for p, u in zip(prior, torch.rand(64, generator=torch.Generator().manual_seed(1)))]
+    lo, hi = lofo.ratio_interval(noisy, prior)
+    point = sum(noisy) / sum(prior)
+    assert lo < point < hi and lo > 0.6 and hi < 1.0
+    assert lofo.ratio_interval([*noisy, None], [*prior, 0.3]) == (lo, hi)  # an unscored image drops out of both
+    with pytest.raises(ValueError, match="1 images scored by both"):
+        lofo.ratio_interval([0.1, None], [0.2, 0.3])
+
+
+def test_the_table_shows_each_ratio_with_its_interval():
+    scores = {"abs_rel": 0.1, "delta1": 0.9, "per_image": [0.1, 0.12, 0.08]}
+    prior = {"abs_rel": 0.2, "delta1": 0.7, "per_image": [0.2, 0.2, 0.2]}
+    text = lofo.table({"room": {"pinhole 70": {"model": scores, "ramp": prior, "mean map": prior}}})
+    assert "| 0.50 (0.40-0.60) | 0.50 (0.40-0.60) | yes |" in text
+    old = {k: v for k, v in scores.items() if k != "per_image"}  # results written before per-image scores
+    assert "| 0.50 | 0.50 | yes |" in lofo.table({"room": {"pinhole 70": {"model": old, "ramp": prior, "mean map": prior}}})
