@@ -76,13 +76,13 @@ def pooled_truth(raydist: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Ten
 def raydist_scores(pred: torch.Tensor, raydist: torch.Tensor, mask: torch.Tensor, max_depth: float) -> dict:
     """AbsRel / delta1 of a relative inverse-depth map against ray distance, by the library's protocol
     (`tokenadapt.recipe.score_batch`: fitted in inverse ray distance, per-image means)."""
-    from tokenadapt.recipe import mean_scores, score_batch
+    from tokenadapt.recipe import is_scored, mean_scores, score_batch
 
     rows = score_batch(pred, raydist, mask, output_kind="disparity", gt_kind="raydist", depth="raydist",
                        alignment="scale_shift", angle_bins=(), depth_cap=max_depth)
     scores = mean_scores(rows)
     # per_image: each image's AbsRel (None where no pixel was scored), for paired intervals (lofo.py)
-    per_image = [r["abs_rel"] if r.get("scored", True) and r["valid_pixels"] > 0 else None for r in rows]
+    per_image = [r["abs_rel"] if is_scored(r) else None for r in rows]
     return {"abs_rel": scores["abs_rel"], "delta1": scores["delta1"], "images": scores["images"],  # scored images
             "per_image": per_image}
 

@@ -32,11 +32,21 @@ from tokenadapt.synthetic.sandbox import (
 from tokenadapt_lab.augment import AugmentConfig, augment_batch
 
 __all__ = ["PRECISIONS", "RECIPES", "SHIPPED_RECIPE", "TARGETS", "FitState", "ResumeError", "SandboxTrainConfig",
-           "checkpoint_path", "fit", "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path",
+           "bf16_is_native", "checkpoint_path", "fit", "load_checkpoint", "renders_path", "resume_point", "save_checkpoint", "snapshot_path",
            "train_sandbox", "training_set"]
 
 PRECISIONS = ("fp32", "bf16")
 """``SandboxTrainConfig.precision`` values: full precision, or the forward pass under bfloat16 autocast."""
+
+
+def bf16_is_native(device: str | torch.device = "cpu") -> bool:
+    """Whether bfloat16 autocast runs in hardware on ``device``: a CUDA device that supports it, or a CPU with
+    AVX512-BF16 or AMX (oneDNN's check). Elsewhere a CPU emulates it: a training step of the zero-shot sandbox took
+    21x as long as in fp32 on an AVX2-only EPYC (``benchmarks/train_precision.py``, session 14)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 TARGETS = {"zdepth": "depth", "raydist": "raydist"}
 """``SandboxTrainConfig.target`` values and the render key (``SyntheticDepthDataset.stack``) each trains on. A
 ``"raydist"`` sandbox predicts inverse ray distance: a lab model for the zero-shot study, not a stand-in the recipe's
@@ -170,6 +180,10 @@ def train_sandbox(
     cfg = cfg if cfg is not None else RECIPES[SHIPPED_RECIPE]
     if snapshot_every < 0:
         raise ValueError(f"snapshot_every={snapshot_every}; expected 0 (no snapshots) or a positive step count")
+    if cfg.precision == "bf16" and not bf16_is_native(device):
+        log(f"warning: precision='bf16' on {device}, which has no bfloat16 hardware (CPU capability "
+            f"{torch.backends.cpu.get_cpu_capability()}): it is emulated, about 20x slower than fp32 a step. Train "
+            "with precision='fp32' (--precision fp32) unless the run must match a bf16 one")
     path = Path(out if out is not None else default_weights_path())
     ckpt = checkpoint_path(path)
     found = resume_point(cfg, path) if resume else None

@@ -146,3 +146,21 @@ def test_the_script_leaves_a_foreign_file_at_the_renders_path_alone_without_a_tr
     err = capsys.readouterr().err
     assert info.value.code == 2 and "not a readable renders file" in err and "Traceback" not in err
     assert renders_path(out).read_bytes() == b"not renders" and not out.exists()
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["bf16-hardware", "emulated"])
+def test_bf16_on_hardware_without_it_is_named_before_rendering(tmp_path, monkeypatch, native):
+    monkeypatch.setattr(sandbox_train, "bf16_is_native", lambda device: native)
+    lines = []
+    train_sandbox(dataclasses.replace(CFG, steps=1, precision="bf16"), progress=False, log=lines.append,
+                  out=tmp_path / "s.safetensors")
+    warned = [i for i, line in enumerate(lines) if line.startswith("warning: precision='bf16' on cpu")]
+    rendered = next(i for i, line in enumerate(lines) if "pinhole images" in line)
+    assert len(warned) == (0 if native else 1) and all(i < rendered for i in warned)
+    assert native or "--precision fp32" in lines[warned[0]]
+    assert (tmp_path / "s.safetensors").is_file()  # a warning, not a refusal: the run trains
+
+
+def test_bf16_is_native_asks_the_hardware():
+    assert sandbox_train.bf16_is_native("cpu") == torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    assert not sandbox_train.bf16_is_native("meta")

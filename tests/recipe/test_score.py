@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from tokenadapt.fisheye import KannalaBrandt
-from tokenadapt.recipe.score import compare, mean_scores, score, score_batch
+from tokenadapt.recipe.score import compare, is_scored, mean_scores, score, score_batch
 
 
 def _rays(*degrees: float) -> torch.Tensor:
@@ -148,6 +148,9 @@ def test_degenerate_images() -> None:
     assert rows[2]["reason"] == "no valid pixels" and rows[2]["valid_pixels"] == 0
     mean = mean_scores(rows)
     assert mean["images"] == 1 and mean["unscored"] == 2 and mean["abs_rel"] == pytest.approx(rows[1]["abs_rel"])
+    assert [is_scored(r) for r in rows] == [False, True, False]
+    # a row without the flag (an angle bin's) counts where it has pixels
+    assert is_scored({"valid_pixels": 3}) and not is_scored({"valid_pixels": 0})
 
 
 def test_all_invalid_ground_truth_is_refused() -> None:

@@ -14,7 +14,7 @@ from tokenadapt.recipe.metrics import METRIC_NAMES, batch_metrics, depth_metrics
 from tokenadapt.recipe.predict import colorize, infer, predict
 from tokenadapt.recipe.protocol import DEFAULT_ANGLE_BINS, ScoreOptions, pixel_angles, to_depth
 from tokenadapt.recipe.run import TrainingError, TrainingRun
-from tokenadapt.recipe.score import compare, mean_scores, score, score_batch
+from tokenadapt.recipe.score import compare, is_scored, mean_scores, score, score_batch
 from tokenadapt.recipe.train import TrainResult, train_tokens
 
 __all__ = [
@@ -45,6 +45,7 @@ __all__ = [
     "fit_scale",
     "fit_scale_shift",
     "infer",
+    "is_scored",
     "mean_metrics",
     "mean_scores",
     "pixel_angles",

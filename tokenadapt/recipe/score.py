@@ -5,7 +5,8 @@ Tensor-level, without datasets or adapters, for the evaluator, the synthetic lab
 * :func:`score`: one image ``(H, W)`` -> one metrics dict with its angle bins;
 * :func:`score_batch`: ``(B, H, W)`` -> one dict per image;
 * :func:`compare`: the same plus the maps (aligned depth, compared ground truth, mask, angles);
-* :func:`mean_scores`: per-image dicts -> the averages (each image weighs one).
+* :func:`mean_scores`: per-image dicts -> the averages (each image weighs one);
+* :func:`is_scored`: whether a row counts in those averages.
 
 A row: ``{"abs_rel", "rmse", "delta1", "delta2", "delta3": float, "valid_pixels": int,
 "undefined_pixels": int, "beyond_max_angle": int, "scale": float, "shift": float, "scored": bool,
@@ -237,8 +238,14 @@ def _one(t: torch.Tensor | None) -> torch.Tensor | None:
     return t[None] if isinstance(t, torch.Tensor) else t
 
 
+def is_scored(row: dict[str, Any]) -> bool:
+    """Whether a row (of :func:`score_batch`, or one of its angle bins) counts in :func:`mean_scores`: it has
+    scored pixels and was not marked unscored (a row without ``"scored"`` counts where it has pixels)."""
+    return bool(row.get("scored", True)) and row["valid_pixels"] > 0
+
+
 def _mean(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    scored = [r for r in rows if r.get("scored", r.get("valid_pixels", 0) > 0) and r["valid_pixels"] > 0]
+    scored = [r for r in rows if is_scored(r)]
     out: dict[str, Any] = {name: (math.fsum(r[name] for r in scored) / len(scored) if scored else math.nan)
                            for name in METRIC_NAMES}
     out["images"] = len(scored)
