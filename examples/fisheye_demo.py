@@ -1,7 +1,8 @@
 """The fisheye recipe end to end on the project's synthetic world (the README's first command).
 
 1. renders perspective training images (rooms and streets) and loads the sandbox depth model
-   (a small DPT trained on pinhole renders only; trained on first use if its weights are missing),
+   (a 2.89M stride-16 hybrid ViT with a U-Net decoder, trained on 40-100 degree pinhole renders of every
+   scene family only: ``RECIPES["zero-shot"]``; trained on first use if its weights are missing),
 2. trains calibration tokens self-supervised on the perspective renders only (paper Eq. 3),
 3. trains the full fine-tuning baseline with the same loss and data,
 4. evaluates base / +tokens / rectify / fine-tune on held-out *ray-cast* fisheye renders of both
@@ -13,8 +14,8 @@
 
 Run: python examples/fisheye_demo.py [--quick] [--out demo_out] [--weights SANDBOX.safetensors]
 
-``--weights`` runs it on another sandbox (any file ``scripts/train_sandbox.py`` writes, e.g. a
-``--stem hybrid --decoder unet`` model) instead of the shipped one.
+``--weights`` runs it on another sandbox (any file ``scripts/train_sandbox.py`` writes, e.g. one of
+``--recipe first``, the 4.8M ViT + DPT shipped until session 14) instead of the shipped one.
 """
 
 import argparse

@@ -1,13 +1,13 @@
 """Train the sandbox depth model on pinhole renders and write its safetensors weights.
 
-    python scripts/train_sandbox.py            # the shipped recipe (36 min on one shared CPU core)
+    python scripts/train_sandbox.py --threads 2   # the shipped recipe, zero-shot (2.2 h on this 2-core CPU)
     python scripts/train_sandbox.py --recipe zero-shot --out zs.safetensors --snapshot-every 2000 --resume
     python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
     python scripts/train_sandbox.py ... --snapshot-every 2000 --resume   # go on from the last snapshot, exactly
 
 ``--recipe`` picks a named recipe (``tokenadapt_lab.sandbox_train.RECIPES``) and every other flag replaces
-one of its options; the default is the shipped weights' recipe, so with no flags but ``--threads 1`` this
-reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions).
+one of its options; the default is the shipped weights' recipe, so with no flags but ``--threads 2`` this
+reproduces ``tokenadapt/synthetic/weights/sandbox.safetensors`` (same library versions and CPU kind).
 """
 
 from __future__ import annotations

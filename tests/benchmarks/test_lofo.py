@@ -5,7 +5,7 @@ import json
 import lofo
 import pytest
 
-TINY = ["--steps", "2", "--train-images", "8", "--embed-dim", "32", "--depth", "2", "--heads", "2"]
+TINY = ["--recipe", "first", "--steps", "2", "--train-images", "8", "--embed-dim", "32", "--depth", "2", "--heads", "2"]
 
 
 def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, capsys):

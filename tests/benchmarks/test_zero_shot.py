@@ -78,7 +78,7 @@ def test_training_set_scores_the_renders_the_model_trained_on(tmp_path, monkeypa
     from tokenadapt_lab.sandbox_train import training_set
 
     weights = tmp_path / "w.safetensors"
-    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "8", "--embed-dim", "32", "--depth", "2",
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "8", "--embed-dim", "32", "--depth", "2",
                                               "--heads", "2", "--features", "8", "--families", "room", "street",
                                               "--out", str(weights)]) == 0
     data = zero_shot.recorded_training_set(str(weights))

@@ -97,7 +97,7 @@ def test_a_checkpoint_from_before_an_option_existed_resumes_as_its_default(tmp_p
 
 def test_the_script_refuses_another_recipes_checkpoint_without_a_traceback(tmp_path, monkeypatch, capsys, load_script):
     out = tmp_path / "s.safetensors"
-    argv = ["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
+    argv = ["--recipe", "first", "--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
             "--snapshot-every", "2", "--out", str(out)]
     with monkeypatch.context() as patch:
         _stop_after_first_checkpoint(patch)
@@ -139,7 +139,7 @@ def test_a_truncated_checkpoint_is_refused_before_rendering_and_left_as_it_was(t
 def test_the_script_leaves_a_foreign_file_at_the_renders_path_alone_without_a_traceback(tmp_path, capsys, load_script):
     out = tmp_path / "s.safetensors"
     renders_path(out).write_bytes(b"not renders")
-    argv = ["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
+    argv = ["--recipe", "first", "--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2", "--heads", "2", "--features", "8",
             "--snapshot-every", "2", "--out", str(out)]
     with pytest.raises(SystemExit) as info:
         load_script("train_sandbox").main(argv)

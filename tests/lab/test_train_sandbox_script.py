@@ -8,7 +8,7 @@ from safetensors import safe_open
 
 def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     out = tmp_path / "s.safetensors"
-    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
                            "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain", "--stem", "conv",
                            "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
@@ -42,7 +42,7 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
-        load_script("train_sandbox").main([*argv, "--out", str(tmp_path / "s.safetensors")])
+        load_script("train_sandbox").main(["--recipe", "first", *argv, "--out", str(tmp_path / "s.safetensors")])
     assert info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "s.safetensors").exists()
 
@@ -53,7 +53,7 @@ def test_hybrid_stem_is_recorded_and_its_training_set_re_renders_item_by_item(tm
     from tokenadapt_lab.sandbox_train import training_set
 
     out = tmp_path / "h.safetensors"
-    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
                                               "--heads", "2", "--features", "8", "--stem", "hybrid",
                                               "--stem-widths", "8", "16", "24", "--decoder", "unet", "--lr", "1e-3", "--no-pos-embed",
                                               "--warmup", "0", "--families",
@@ -79,7 +79,7 @@ def test_bf16_snapshots_are_written_beside_the_weights_with_their_step(tmp_path,
     from tokenadapt_lab.sandbox_train import snapshot_path
 
     out = tmp_path / "b.safetensors"
-    assert load_script("train_sandbox").main(["--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "4", "--train-images", "6", "--embed-dim", "32", "--depth", "2",
                                               "--heads", "2", "--features", "8", "--precision", "bf16",
                                               "--snapshot-every", "2", "--out", str(out)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.safetensors", "b.step2.safetensors"]
@@ -98,7 +98,7 @@ def test_a_stride_2_stem_is_recorded(tmp_path, load_script):
     from tokenadapt.synthetic.sandbox import load_sandbox_model
 
     out = tmp_path / "s2.safetensors"
-    assert load_script("train_sandbox").main(["--steps", "1", "--train-images", "4", "--embed-dim", "32", "--depth", "2",
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "4", "--embed-dim", "32", "--depth", "2",
                                               "--heads", "2", "--stem", "hybrid", "--decoder", "unet", "--patch-size", "16",
                                               "--stem-stride", "2", "--stem-widths", "8", "16", "24",
                                               "--out", str(out)]) == 0
@@ -129,3 +129,13 @@ def test_an_unknown_recipe_is_refused(tmp_path, capsys, load_script):
         load_script("train_sandbox").main(["--recipe", "best", "--out", str(tmp_path / "s.safetensors")])
     assert info.value.code == 2 and "--recipe: invalid choice: 'best'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_the_shipped_weights_record_the_shipped_recipe():
+    """``SHIPPED_RECIPE`` names what trained ``tokenadapt/synthetic/weights/sandbox.safetensors``: the demo's first-use
+    training and ``scripts/train_sandbox.py`` without flags reproduce that file, not another recipe."""
+    from tokenadapt.synthetic import default_weights_path, sandbox_metadata
+    from tokenadapt_lab.sandbox_train import RECIPES, SHIPPED_RECIPE, _with_later_defaults
+
+    recorded = _with_later_defaults(sandbox_metadata(default_weights_path())["recipe"])
+    assert recorded == json.loads(json.dumps(RECIPES[SHIPPED_RECIPE].to_dict()))
