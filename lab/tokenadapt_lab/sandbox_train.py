@@ -47,6 +47,8 @@ def bf16_is_native(device: str | torch.device = "cpu") -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     return device.type == "cpu" and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 TARGETS = {"zdepth": "depth", "raydist": "raydist"}
 """``SandboxTrainConfig.target`` values and the render key (``SyntheticDepthDataset.stack``) each trains on. A
 ``"raydist"`` sandbox predicts inverse ray distance: a lab model for the zero-shot study, not a stand-in the recipe's
