@@ -135,7 +135,7 @@ def test_the_shipped_weights_record_the_shipped_recipe():
     """``SHIPPED_RECIPE`` names what trained ``tokenadapt/synthetic/weights/sandbox.safetensors``: the demo's first-use
     training and ``scripts/train_sandbox.py`` without flags reproduce that file, not another recipe."""
     from tokenadapt.synthetic import default_weights_path, sandbox_metadata
-    from tokenadapt_lab.sandbox_train import RECIPES, SHIPPED_RECIPE, _with_later_defaults
+    from tokenadapt_lab.sandbox_train import RECIPES, SHIPPED_RECIPE
 
-    recorded = _with_later_defaults(sandbox_metadata(default_weights_path())["recipe"])
+    recorded = sandbox_metadata(default_weights_path())["recipe"]
     assert recorded == json.loads(json.dumps(RECIPES[SHIPPED_RECIPE].to_dict()))
