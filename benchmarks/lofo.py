@@ -8,7 +8,8 @@ For each family F it trains ``scripts/train_sandbox.py --hold-out F --out OUT/lo
 plus the arguments after ``--`` (skipped when that file exists: the runs are cached, and a run
 interrupted half-way leaves no file, because the trainer writes atomically; with
 ``--snapshot-every N --resume`` among them, such a run goes on from its last snapshot), ``--jobs`` of them
-at a time with one thread each. Then it scores each model on renders of the family it never saw,
+at a time with ``--threads`` threads each (default: the cores this process may use, shared out among the
+jobs; one job on both cores of a 2-core box steps 1.7x as fast as on one). Then it scores each model on renders of the family it never saw,
 exactly as ``benchmarks/zero_shot.py`` does (ray-distance AbsRel / delta1 after alignment on
 inverse ray distance, against the two image-independent priors fitted on the truth), and with
 ``--reference`` also a model that *did* train on F (the in-distribution reference: how much of
@@ -39,10 +40,16 @@ def weights_for(out: Path, family: str) -> Path:
     return out / f"lofo_{family}.safetensors"
 
 
-def train_missing(families: list[str], out: Path, train_args: list[str], jobs: int) -> dict[str, float]:
-    """Train the hold-out models that ``out`` lacks, ``jobs`` at a time; wall seconds per family trained."""
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the OS says, else the machine's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def train_missing(families: list[str], out: Path, train_args: list[str], jobs: int, threads: int) -> dict[str, float]:
+    """Train the hold-out models that ``out`` lacks, ``jobs`` at a time on ``threads`` threads each; wall seconds per
+    family trained."""
     todo = [f for f in families if not weights_for(out, f).exists()]
-    env = {**os.environ, "OMP_NUM_THREADS": "1",
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads),
            "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "lab"), os.environ.get("PYTHONPATH", "")])}
     running: dict[str, tuple[subprocess.Popen, float, IO[str]]] = {}  # family -> (process, start, its log)
     seconds: dict[str, float] = {}
@@ -52,7 +59,7 @@ def train_missing(families: list[str], out: Path, train_args: list[str], jobs: i
             # appended: a run resumed with --resume keeps the log of the steps before it
             log = open(out / f"lofo_{family}.log", "a")  # noqa: SIM115 - closed when the process ends
             cmd = [sys.executable, str(TRAINER), "--hold-out", family, "--out", str(weights_for(out, family)),
-                   "--threads", "1", *train_args]
+                   "--threads", str(threads), *train_args]
             print(f"training without {family}: {' '.join(cmd[1:])}", flush=True)
             running[family] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time(), log)
         time.sleep(1)
@@ -147,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the hold-out models, logs and results")
     parser.add_argument("--families", nargs="+", default=None, help="families to hold out (default: every one)")
-    parser.add_argument("--jobs", type=int, default=1, help="trainings at a time, one thread each (default 1)")
+    parser.add_argument("--jobs", type=int, default=1, help="trainings at a time (default 1)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="threads of each training and of the scoring (default: the usable cores / --jobs, at least 1)")
     parser.add_argument("--reference", type=Path, default=None, help="a model trained on every family, scored too")
     parser.add_argument("--n", type=int, default=128, help="test renders per family and lens (default %(default)s)")
     parser.add_argument("--fov", type=float, default=TEST_FOV, help="pinhole horizontal FOV (default %(default)s)")
@@ -164,18 +173,23 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
     if args.jobs < 1:
         parser.error(f"--jobs {args.jobs}; expected at least 1")
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads {args.threads}; expected at least 1")
     if args.reference is not None and not args.reference.is_file():
         parser.error(f"--reference {str(args.reference)!r} does not exist; pass a file written by train_sandbox.py")
     if any(a.startswith("--hold-out") or a.startswith("--out") or a == "--families" for a in train_args):
         parser.error("the arguments after -- go to every training; --hold-out, --out and --families are set per family")
+    if any(a.startswith("--threads") for a in train_args):
+        parser.error("--threads after -- would be overridden; pass it before -- (it sets each training's threads)")
+    threads = args.threads or max(1, usable_cores() // args.jobs)
     args.out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(1)
-    seconds = train_missing(families, args.out, train_args, args.jobs)
+    torch.set_num_threads(threads)
+    seconds = train_missing(families, args.out, train_args, args.jobs, threads)
     results = score(families, args.out, args.reference, args.n, args.fov, args.fisheye, args.seed, args.max_depth)
     text = table(results)
     print(text)
     (args.out / "lofo.md").write_text(f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n")
-    (args.out / "lofo.json").write_text(json.dumps({"argv": argv, "train_seconds": seconds, "results": results}, indent=1))
+    (args.out / "lofo.json").write_text(json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1))
     return 0
 
 

@@ -13,6 +13,8 @@ def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, 
     base = ["--out", str(out), "--families", "room", "street", "--n", "4"]
     assert lofo.main([*base, "--jobs", "2", "--fisheye", "160", "--", *TINY]) == 0
     saved = json.loads((out / "lofo.json").read_text())
+    assert saved["threads"] == max(1, lofo.usable_cores() // 2)  # the cores shared out among the jobs
+    assert f"--threads {saved['threads']} --recipe first" in capsys.readouterr().out
     assert set(saved["train_seconds"]) == {"room", "street"}
     for family in ("room", "street"):
         assert lofo.weights_for(out, family).is_file()
@@ -28,9 +30,9 @@ def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, 
 
     stamp = lofo.weights_for(out, "room").stat().st_mtime_ns
     ref = lofo.weights_for(out, "street")
-    assert lofo.main([*base, "--reference", str(ref), "--", *TINY]) == 0  # cached: no training
+    assert lofo.main([*base, "--reference", str(ref), "--threads", "1", "--", *TINY]) == 0  # cached: no training
     again = json.loads((out / "lofo.json").read_text())
-    assert again["train_seconds"] == {} and lofo.weights_for(out, "room").stat().st_mtime_ns == stamp
+    assert again["train_seconds"] == {} and again["threads"] == 1 and lofo.weights_for(out, "room").stat().st_mtime_ns == stamp
     assert "reference" in again["results"]["room"]["pinhole 70"]
     assert "reference (trained on it)" in (out / "lofo.md").read_text()
 
@@ -38,6 +40,8 @@ def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--families", "nope"], "not scene families"),
     (["--jobs", "0"], "at least 1"),
+    (["--threads", "0"], "--threads 0; expected at least 1"),
+    (["--", "--threads", "2"], "pass it before --"),
     (["--reference", "missing.safetensors"], "does not exist"),
     (["--", "--hold-out", "room"], "set per family"),
 ])
