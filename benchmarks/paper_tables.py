@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from tokenadapt.recipe.files import atomic_write
 from tokenadapt.synthetic.sandbox import load_sandbox_model
 from tokenadapt_lab import experiment as ex
 
@@ -219,7 +220,8 @@ def main() -> None:
             t0 = time.perf_counter()
             done[name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-            json_path.write_text(json.dumps(raw, indent=1))  # partial results survive an interruption
+            text = json.dumps(raw, indent=1)  # partial results survive an interruption, even one mid-write:
+            atomic_write(json_path, lambda f, text=text: f.write(text.encode()))
     cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
     text = report(raw, args, cfg, time.perf_counter() - started, model)
     Path(args.out).write_text(text)
