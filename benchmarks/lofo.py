@@ -32,6 +32,8 @@ from typing import IO
 import torch
 from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, score_family
 
+from tokenadapt.recipe.files import atomic_write
+
 REPO = Path(__file__).resolve().parents[1]
 TRAINER = REPO / "scripts" / "train_sandbox.py"
 
@@ -188,8 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     results = score(families, args.out, args.reference, args.n, args.fov, args.fisheye, args.seed, args.max_depth)
     text = table(results)
     print(text)
-    (args.out / "lofo.md").write_text(f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n")
-    (args.out / "lofo.json").write_text(json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1))
+    report = f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n"
+    raw = json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1)
+    for name, body in (("lofo.md", report), ("lofo.json", raw)):  # an earlier run's results stay whole until replaced
+        atomic_write(args.out / name, lambda f, body=body: f.write(body.encode()))
     return 0
 
 
