@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic import load_sandbox_model
 from tokenadapt_lab.ladder import ROWS, LadderConfig, gap_closed, make_sets, run_row
 
@@ -116,8 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         for row in todo:
             torch.manual_seed(seed)
             done[row] = run_row(row, base_model, sets, cfg)
-            text = json.dumps(results, indent=1, default=float)  # the resume file: never left half-written
-            atomic_write(args.out, lambda f, text=text: f.write(text.encode()))
+            save_text(args.out, json.dumps(results, indent=1, default=float))  # the resume file: never half-written
             print(f"seed {seed} {row}: {done[row]['seconds']:.0f} s", flush=True)
     cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
     merged = {seed: dict(rows) for seed, rows in results.items()}

@@ -32,7 +32,7 @@ from typing import IO
 import torch
 from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, score_family
 
-from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.files import save_text
 
 REPO = Path(__file__).resolve().parents[1]
 TRAINER = REPO / "scripts" / "train_sandbox.py"
@@ -190,10 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     results = score(families, args.out, args.reference, args.n, args.fov, args.fisheye, args.seed, args.max_depth)
     text = table(results)
     print(text)
-    report = f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n"
-    raw = json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1)
-    for name, body in (("lofo.md", report), ("lofo.json", raw)):  # an earlier run's results stay whole until replaced
-        atomic_write(args.out / name, lambda f, body=body: f.write(body.encode()))
+    # atomic: an earlier run's results stay whole until replaced
+    save_text(args.out / "lofo.md", f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n")
+    save_text(args.out / "lofo.json",
+              json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1))
     return 0
 
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from tokenadapt.recipe.files import atomic_write
+from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic.sandbox import load_sandbox_model
 from tokenadapt_lab import experiment as ex
 
@@ -198,7 +198,7 @@ def main() -> None:
             print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
             raw = {seed: rows for seed, rows in raw.items() if seed not in incomplete}
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-        Path(args.out).write_text(report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights)))
+        save_text(args.out, report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights)))
         return
 
     started = time.perf_counter()
@@ -220,11 +220,12 @@ def main() -> None:
             t0 = time.perf_counter()
             done[name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-            text = json.dumps(raw, indent=1)  # partial results survive an interruption, even one mid-write:
-            atomic_write(json_path, lambda f, text=text: f.write(text.encode()))
+            # json.dumps, not save_json: NaN stays NaN (save_json writes null). Atomic: an interruption mid-write
+            # leaves the last whole file, so partial results survive it
+            save_text(json_path, json.dumps(raw, indent=1))
     cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
     text = report(raw, args, cfg, time.perf_counter() - started, model)
-    Path(args.out).write_text(text)
+    save_text(args.out, text)
     print(text)
 
 

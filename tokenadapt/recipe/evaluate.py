@@ -25,7 +25,7 @@ from torch.utils.data import Dataset
 from tokenadapt.models.base import DepthAdapter
 from tokenadapt.models.lookup import as_adapter
 from tokenadapt.recipe.data import DatasetMeta, DepthDataset
-from tokenadapt.recipe.files import atomic_write, save_json
+from tokenadapt.recipe.files import save_json, save_text
 from tokenadapt.recipe.predict import infer
 from tokenadapt.recipe.protocol import DEFAULT_DEPTH_CAP, Depth, ProtocolName, ScoreOptions
 from tokenadapt.recipe.report import EvalReport
@@ -318,8 +318,7 @@ def _write(out: Path, report: EvalReport, figures: dict[str, dict[str, Any]]) ->
     from tokenadapt.recipe.figures import save_comparison
 
     save_json(out / "metrics.json", report.to_dict())
-    text = report.to_markdown()
-    atomic_write(out / "metrics.md", lambda f: f.write(text.encode()), mkdir=True)
+    save_text(out / "metrics.md", report.to_markdown())
     for stem, sample in figures.items():
         save_comparison(out / "figures" / f"{stem}.png", sample["image"], sample["gt"], sample["valid"],
                         sample["preds"], title=stem)

@@ -1,4 +1,4 @@
-"""The recipe's output files (JSON, ``.npy``, PNG), each written atomically with the core's
+"""The recipe's output files (text, JSON, ``.npy``, PNG), each written atomically with the core's
 `tokenadapt._atomic.atomic_write`, creating the target's folder first."""
 
 from __future__ import annotations
@@ -12,13 +12,17 @@ import numpy as np
 
 from tokenadapt._atomic import atomic_write
 
-__all__ = ["atomic_write", "save_json", "save_npy", "save_png"]
+__all__ = ["atomic_write", "save_json", "save_npy", "save_png", "save_text"]
+
+
+def save_text(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` as UTF-8."""
+    return atomic_write(path, lambda f: f.write(text.encode()), mkdir=True)
 
 
 def save_json(path: str | os.PathLike[str], data: Any) -> Path:
     """Write ``data`` as indented JSON (NaN written as ``null``)."""
-    text = json.dumps(_no_nan(data), indent=2, sort_keys=False) + "\n"
-    return atomic_write(path, lambda f: f.write(text.encode()), mkdir=True)
+    return save_text(path, json.dumps(_no_nan(data), indent=2, sort_keys=False) + "\n")
 
 
 def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> Path:
