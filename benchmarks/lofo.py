@@ -9,7 +9,7 @@ plus the arguments after ``--`` (skipped when that file exists: the runs are cac
 interrupted half-way leaves no file, because the trainer writes atomically; with
 ``--snapshot-every N --resume`` among them, such a run goes on from its last snapshot), ``--jobs`` of them
 at a time with ``--threads`` threads each (default: the cores this process may use, shared out among the
-jobs; one job on both cores of a 2-core box steps 1.7x as fast as on one). Then it scores each model on renders of the family it never saw,
+jobs; the zero-shot recipe stepped in 0.45-0.50 s as one job on both threads of a 2-core AVX2 EPYC, session 15). Then it scores each model on renders of the family it never saw,
 exactly as ``benchmarks/zero_shot.py`` does (ray-distance AbsRel / delta1 after alignment on
 inverse ray distance, against the two image-independent priors fitted on the truth), and with
 ``--reference`` also a model that *did* train on F (the in-distribution reference: how much of
