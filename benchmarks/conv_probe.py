@@ -101,10 +101,12 @@ def run(args: argparse.Namespace, defaults, families: tuple[str, ...]) -> str:
     seconds = time.time() - t0
     rows = score(model)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"argv": sys.argv[1:], "train_seconds": seconds, "load_average": os.getloadavg()[0],
-                       "recipe": cfg.to_dict(), "widths": args.widths, "results": rows,
-                       "snapshots": {str(k): v for k, v in snapshots.items()}}, fh, indent=1)
+        from tokenadapt.recipe.files import save_text
+
+        save_text(args.json, json.dumps({"argv": sys.argv[1:], "train_seconds": seconds,
+                                         "load_average": os.getloadavg()[0], "recipe": cfg.to_dict(),
+                                         "widths": args.widths, "results": rows,
+                                         "snapshots": {str(k): v for k, v in snapshots.items()}}, indent=1))
     return table(rows, seconds)
 
 

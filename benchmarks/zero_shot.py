@@ -305,8 +305,9 @@ def main() -> None:
     else:
         results = score_lenses(model, families, args)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"args": vars(args), "results": results}, fh, indent=1)
+        from tokenadapt.recipe.files import save_text
+
+        save_text(args.json, json.dumps({"args": vars(args), "results": results}, indent=1))
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ from typing import Any
 
 import torch
 
+from tokenadapt._atomic import atomic_write
 from tokenadapt.fisheye.brown_conrady import BrownConrady
 from tokenadapt.fisheye.camera import Camera
 from tokenadapt.fisheye.kannala_brandt import KannalaBrandt
@@ -141,8 +142,7 @@ def write_camera(camera: Camera, path: str | os.PathLike[str], *, camera_id: int
         text = json.dumps(_to_nerfstudio(camera), indent=4) + "\n"
     else:
         raise ValueError(f"{path}: unknown calibration file type {suffix!r}; expected .yaml, .txt or .json")
-    path.write_text(text)
-    return path
+    return atomic_write(path, lambda f: f.write(text.encode()))  # a reader never sees half a file
 
 
 # ----------------------------------------------------------------------------- KITTI-360 (MEI YAML)
