@@ -35,7 +35,6 @@ import argparse
 import contextlib
 import gc
 import json
-import os
 import platform
 import signal
 import statistics
@@ -164,16 +163,12 @@ def exit_code(report: dict[str, Any]) -> int:
 
 # ---------------------------------------------------------------- report
 def write_report(out: Path, report: dict[str, Any]) -> None:
-    """`out/report.json` and `out/report.md`, each replaced whole (a reader never sees half a file)."""
-    out.mkdir(parents=True, exist_ok=True)
-    _replace(out / "report.json", json.dumps(report, indent=1, default=str) + "\n")
-    _replace(out / "report.md", markdown(report))
+    """`out/report.json` and `out/report.md`, each replaced whole and atomically (`save_text`: a
+    reader, or a run killed mid-write, never leaves half a file)."""
+    from tokenadapt.recipe.files import save_text
 
-
-def _replace(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    save_text(out / "report.json", json.dumps(report, indent=1, default=str) + "\n")
+    save_text(out / "report.md", markdown(report))
 
 
 def markdown(report: dict[str, Any]) -> str:

@@ -98,6 +98,25 @@ def test_the_alarm_interrupts_an_item_inside_its_work(tmp_path):
     assert json.loads((tmp_path / "report.json").read_text())["complete"] is False
 
 
+def test_the_report_is_replaced_whole_and_a_failed_write_keeps_the_last_one(tmp_path, monkeypatch):
+    out = tmp_path / "new" / "folder"  # made on first write
+    dc.write_report(out, {"complete": False, "stages": []})
+    dc.write_report(out, {"complete": True, "stages": []})
+    assert json.loads((out / "report.json").read_text())["complete"] is True
+    assert sorted(p.name for p in out.iterdir()) == ["report.json", "report.md"]  # no temporary left
+
+    class Unwritable(str):
+        def encode(self, *args, **kwargs):  # fails inside the write, after the temporary is open
+            raise OSError("disk full")
+
+    monkeypatch.setattr(dc, "markdown", lambda report: Unwritable("half a table"))
+    before = (out / "report.md").read_text()
+    with pytest.raises(OSError):
+        dc.write_report(out, {"complete": False, "stages": []})
+    assert (out / "report.md").read_text() == before
+    assert sorted(p.name for p in out.iterdir()) == ["report.json", "report.md"]
+
+
 def test_markdown_has_the_device_and_one_table_per_set_of_columns():
     report = {"device": {"gpu": "NVIDIA H100", "driver": "550.54"}, "budget_s": 480, "elapsed_s": 12.0,
               "complete": True,
