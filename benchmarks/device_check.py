@@ -56,6 +56,8 @@ from cuda_paths import cuda_path_items  # noqa: E402
 from devices import markdown_table  # noqa: E402
 from train_cost import clock_for, gpu_s, images, make_run, step, time_steps  # noqa: E402
 
+from tokenadapt.recipe.files import save_text  # noqa: E402
+
 NO_CUDA = 3
 PARTIAL = 4
 Row = dict[str, Any]
@@ -163,10 +165,8 @@ def exit_code(report: dict[str, Any]) -> int:
 
 # ---------------------------------------------------------------- report
 def write_report(out: Path, report: dict[str, Any]) -> None:
-    """`out/report.json` and `out/report.md`, each replaced whole and atomically (`save_text`: a
-    reader, or a run killed mid-write, never leaves half a file)."""
-    from tokenadapt.recipe.files import save_text
-
+    """`out/report.json` and `out/report.md`, each replaced atomically (`save_text`): a reader never
+    sees half a file, and a run killed mid-write leaves the last whole one."""
     save_text(out / "report.json", json.dumps(report, indent=1, default=str) + "\n")
     save_text(out / "report.md", markdown(report))
 
