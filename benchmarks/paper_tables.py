@@ -18,7 +18,9 @@ axis; perspective sets compare z-depth. The old whole-frame z-disparity protocol
 ~120°, issue 10) stays as a labelled "legacy" column of Table 1 only.
 
 Run: python benchmarks/paper_tables.py [--seeds 0 1 2] [--steps 300] [--weights W] [--out benchmarks/RESULTS_paper.md]
-(results are written after every variant; re-running with the same --out skips variants already there)
+(results are written after every variant; re-running with the same --out skips variants already there).
+A seed's variants split over several processes, each with its own --out, combine with
+``--merge a.json b.json --report-only --out benchmarks/RESULTS_paper.md``.
 """
 
 import argparse
@@ -92,6 +94,38 @@ def gap_closed(raw: dict, variant: str, family: str, kind: str) -> str:
     return text if text == "n/a" else text + " %"
 
 
+def merge_runs(paths) -> dict[str, dict]:
+    """The rows of several runs' JSON files as one ``{seed: {variant: row}}``; later files add what earlier lack.
+
+    A seed and variant found in two files must hold the same numbers: two different rows under one name
+    mean two different runs, and keeping either silently would report a table no single command made.
+    """
+    merged: dict[str, dict] = {}
+    origin: dict[tuple[str, str], str] = {}
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise SystemExit(f"paper_tables: {path}: no such file; pass the JSON an earlier run wrote "
+                             "beside its --out report")
+        try:
+            raw = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise SystemExit(f"paper_tables: {path} is not JSON ({err}); pass the JSON an earlier run "
+                             "wrote beside its --out report") from None
+        if not isinstance(raw, dict) or not all(isinstance(rows, dict) for rows in raw.values()):
+            raise SystemExit(f"paper_tables: {path} is not a paper_tables result (expected "
+                             "{seed: {variant: row}}); pass the JSON an earlier run wrote beside its --out report")
+        for seed, rows in raw.items():
+            done = merged.setdefault(seed, {})
+            for variant, row in rows.items():
+                if variant not in done:
+                    done[variant], origin[seed, variant] = row, str(path)
+                elif json.dumps(done[variant], sort_keys=True) != json.dumps(row, sort_keys=True):
+                    raise SystemExit(f"paper_tables: seed {seed} variant {variant!r} differs between "
+                                     f"{origin[seed, variant]} and {path}; merge runs of different variants, "
+                                     "or drop one of the two files")
+    return merged
+
+
 def sandbox_name(model) -> str:
     """What the tables ran on, e.g. ``2.89M sandbox (hybrid ViT, patch 16, U-Net decoder)``."""
     c = model.config
@@ -106,8 +140,11 @@ def report(raw: dict, args, cfg, seconds: float, model) -> str:
     duration = "" if math.isnan(seconds) else f"{seconds / 60:.0f} min. "
     cmd = (f"python benchmarks/paper_tables.py --seeds {' '.join(seeds)} --steps {cfg.steps} --test-images {cfg.test_images}"
            f" --train-images {cfg.train_images}" + (f" --weights {args.weights}" if args.weights else ""))
-    if args.merge:  # two invocations: the paper's variants, then the knobs merged into the same JSON
-        cmd += f" --variants {' '.join(args.variants)} --merge {args.merge}` after the run without `--variants"
+    if args.merge and args.report_only:  # runs made separately (e.g. one seed's variants in two processes)
+        cmd = (f"python benchmarks/paper_tables.py --merge {' '.join(args.merge)} --report-only --out {args.out}` "
+               f"combining runs of `{cmd}")
+    elif args.merge:  # two invocations: the paper's variants, then the knobs merged into the same JSON
+        cmd += f" --variants {' '.join(args.variants)} --merge {' '.join(args.merge)}` after the run without `--variants"
     lines = [
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
@@ -186,13 +223,24 @@ def main() -> None:
     parser.add_argument("--test-images", type=int, default=24)
     parser.add_argument("--train-images", type=int, default=512)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--merge", default=None, help="JSON of an earlier run to add these variants to")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                        help="JSON files of earlier runs to combine and add these variants to (a seed's variants "
+                             "may come from different files)")
     parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
     parser.add_argument("--weights", default=None, help="sandbox weights (default: the shipped model)")
-    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the --out JSON, run nothing")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the --out JSON and the --merge files, run nothing")
     args = parser.parse_args()
+    json_path = Path(args.out).with_suffix(".json")
+    merge = args.merge or []
+    own = [json_path] if json_path.is_file() and json_path not in map(Path, merge) else []
+    raw = merge_runs([*own, *merge])  # every file checked before anything runs; --out's own rows are kept
     if args.report_only:
-        raw = json.loads(Path(args.out).with_suffix(".json").read_text())
+        if not own and not merge:
+            raise SystemExit(f"paper_tables: --report-only: no results at {json_path}; pass the --out of an "
+                             "earlier run, or its JSON files with --merge")
+        if merge:  # the combined rows become the report's JSON, as one run would have left them
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            save_text(json_path, json.dumps(raw, indent=1))
         incomplete = [seed for seed, rows in raw.items() if any(v not in rows for v in args.variants)]
         if incomplete:  # an interrupted run: report the seeds that have every variant
             print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
@@ -203,10 +251,7 @@ def main() -> None:
 
     started = time.perf_counter()
     model = load_sandbox_model(args.weights)
-    json_path = Path(args.out).with_suffix(".json")
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    resume = Path(args.merge) if args.merge else json_path
-    raw: dict[str, dict] = json.loads(resume.read_text()) if resume.is_file() else {}
     for seed in args.seeds:
         if all(v in raw.get(str(seed), {}) for v in args.variants):
             continue  # resumed: this seed is complete (its renders are not made again)

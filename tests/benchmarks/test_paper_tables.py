@@ -2,8 +2,10 @@
 
 import json
 import sys
+from pathlib import Path
 
 import paper_tables
+import pytest
 
 ALL = ["base", "tokens", "finetune", "rectify", "single+l1", "single+logl1", "fisheye-frame", "shared", "supervised"]
 
@@ -37,3 +39,81 @@ def test_the_report_names_the_sandbox_it_ran_on():
     assert paper_tables.sandbox_name(unet).endswith("M sandbox (hybrid ViT, patch 16, U-Net decoder)")
     vit = SandboxDepthModel(SandboxConfig(img_size=32, embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1), features=8))
     assert paper_tables.sandbox_name(vit).endswith("M sandbox (ViT, patch 8, DPT decoder)")
+
+
+COMMITTED = Path(__file__).resolve().parents[2] / "benchmarks" / "RESULTS_paper_s16.json"
+
+
+def _split_seed_1(tmp_path):
+    """The committed three-seed run cut the way two processes would leave it: seed 1's variants in two files."""
+    raw = json.loads(COMMITTED.read_text())
+    variants = list(raw["1"])
+    a = {"0": raw["0"], "1": {v: raw["1"][v] for v in variants[:10]}, "2": raw["2"]}
+    b = {"1": {v: raw["1"][v] for v in variants[10:]}}
+    paths = [tmp_path / "a.json", tmp_path / "b.json"]
+    for path, rows in zip(paths, (a, b)):
+        path.write_text(json.dumps(rows, indent=1))
+    return raw, paths
+
+
+def test_merge_combines_one_seeds_variants_from_two_runs_and_reports_them_as_one(tmp_path, monkeypatch):
+    raw, (a, b) = _split_seed_1(tmp_path)
+    whole = tmp_path / "whole.md"
+    whole.with_suffix(".json").write_text(COMMITTED.read_text())
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--report-only", "--out", str(whole)])
+    paper_tables.main()
+
+    out = tmp_path / "merged.md"
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--merge", str(a), str(b), "--report-only", "--out", str(out)])
+    paper_tables.main()
+    assert out.with_suffix(".json").read_text() == json.dumps(raw, indent=1)  # as text: NaN cells are not == NaN
+    merged_text, whole_text = out.read_text(), whole.read_text()
+    assert f"--merge {a} {b} --report-only" in merged_text
+    assert merged_text.split("\n", 3)[3] == whole_text.split("\n", 3)[3]  # every table equals the one-file report
+
+
+def test_merge_refuses_two_different_rows_under_one_name_and_writes_nothing(tmp_path, monkeypatch):
+    raw, (a, b) = _split_seed_1(tmp_path)
+    rows = json.loads(b.read_text())
+    other = dict(rows["1"])
+    name = next(iter(other))
+    other[name] = raw["0"][name]  # seed 0's numbers filed under seed 1: a different run
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps({"1": other}))
+    out = tmp_path / "merged.md"
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--merge", str(a), str(b), str(c), "--report-only",
+                                      "--out", str(out)])
+    with pytest.raises(SystemExit, match=f"seed 1 variant '{name}' differs between {b} and {c}"):
+        paper_tables.main()
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_merge_keeps_the_rows_already_at_out_and_accepts_the_same_rows_twice(tmp_path, monkeypatch):
+    raw, (a, b) = _split_seed_1(tmp_path)
+    out = tmp_path / "merged.md"
+    out.with_suffix(".json").write_text(b.read_text())  # seed 1's last variants, from an earlier combine
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--merge", str(a), str(a), "--report-only", "--out", str(out)])
+    paper_tables.main()
+    combined = json.loads(out.with_suffix(".json").read_text())
+    assert {seed: set(rows) for seed, rows in combined.items()} == {seed: set(rows) for seed, rows in raw.items()}
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "no such file"),
+    ("{not json", "is not JSON"),
+    ('[1, 2]', "is not a paper_tables result"),
+    ('{"0": [1]}', "is not a paper_tables result"),
+])
+def test_merge_names_a_file_it_cannot_use(tmp_path, content, message):
+    path = tmp_path / "bad.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(SystemExit, match=f"{path}.*{message}.*pass the JSON an earlier run wrote"):
+        paper_tables.merge_runs([path])
+
+
+def test_report_only_without_results_says_where_it_looked(tmp_path, monkeypatch):
+    out = tmp_path / "none.md"
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--report-only", "--out", str(out)])
+    with pytest.raises(SystemExit, match=f"no results at {out.with_suffix('.json')}"):
+        paper_tables.main()
