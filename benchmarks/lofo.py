@@ -16,6 +16,14 @@ inverse ray distance, against the two image-independent priors fitted on the tru
 the prior's margin holding F out costs). A family passes the bar when the model is at or below
 0.8x both priors; each ratio comes with its 95% bootstrap interval over the test images (resampled in pairs), to
 show how clearly. The table goes to stdout and ``OUT/lofo.md``, every number to ``OUT/lofo.json``.
+
+Hold-outs trained in different runs (one a session, on a 2-core box) make one table with
+
+    python benchmarks/lofo.py --table-only benchmarks/RESULTS_lofo_s13.json benchmarks/RESULTS_lofo_s15.json ...
+
+which trains and scores nothing: it reads the runs' ``lofo.json`` files, refuses two that score the same
+family differently or by different test protocols (``--n``, ``--fov``, ``--fisheye``, ``--seed``,
+``--max-depth``), and says how many families pass and which are not held out yet.
 """
 
 from __future__ import annotations
@@ -149,12 +157,69 @@ def table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    train_args = argv[argv.index("--") + 1:] if "--" in argv else []
-    own = argv[: argv.index("--")] if "--" in argv else argv
+PROTOCOL = ("n", "fov", "fisheye", "seed", "max_depth")  # what makes two runs' scores comparable
+
+
+def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
+    """The results of several runs' ``lofo.json`` files as one, and the file each family's row came from.
+
+    Every file must score by the same test protocol, and a family scored in two files must have the same numbers
+    there (the same run copied twice); anything else is refused, naming both files.
+    """
+    results: dict[str, dict] = {}
+    source: dict[str, Path] = {}
+    protocol: tuple[Path, dict] | None = None
+    for path in paths:
+        hint = "pass the lofo.json a run of benchmarks/lofo.py wrote (or its copy in benchmarks/RESULTS_lofo_*.json)"
+        if not path.is_file():
+            raise SystemExit(f"lofo: --table-only {path}: no such file; {hint}")
+        try:
+            saved = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise SystemExit(f"lofo: --table-only {path} is not JSON ({err}); {hint}") from None
+        if not isinstance(saved, dict) or not isinstance(saved.get("results"), dict) or not isinstance(
+                saved.get("argv"), list):
+            raise SystemExit(f"lofo: --table-only {path} has no 'argv' and 'results'; {hint}")
+        own = saved["argv"][: saved["argv"].index("--")] if "--" in saved["argv"] else saved["argv"]
+        settings = vars(build_parser().parse_known_args([str(a) for a in own])[0])
+        this = {key: settings[key] for key in PROTOCOL}
+        if protocol is None:
+            protocol = (path, this)
+        elif this != protocol[1]:
+            diff = ", ".join(f"--{k.replace('_', '-')} {protocol[1][k]} vs {this[k]}" for k in PROTOCOL
+                             if this[k] != protocol[1][k])
+            raise SystemExit(f"lofo: {protocol[0]} and {path} score by different test protocols ({diff}); "
+                             "a table compares runs scored alike, so re-score one with the other's settings")
+        for family, lenses in saved["results"].items():
+            if family in results and json.dumps(results[family], sort_keys=True) != json.dumps(lenses, sort_keys=True):
+                raise SystemExit(f"lofo: family {family!r} is scored differently in {source[family]} and {path}; "
+                                 "keep the file of the run you mean")
+            results.setdefault(family, lenses)
+            source.setdefault(family, path)
+    return results, source
+
+
+def summary(results: dict[str, dict], families: list[str]) -> str:
+    """How many of ``families`` pass the bar on every lens scored, and which are not held out yet."""
+    passed = [f for f in families if f in results and all(
+        max(r["model"]["abs_rel"] / r["ramp"]["abs_rel"], r["model"]["abs_rel"] / r["mean map"]["abs_rel"]) <= CREDIBLE
+        for r in results[f].values())]
+    failed = [f for f in families if f in results and f not in passed]
+    missing = [f for f in families if f not in results]
+    text = f"{len(passed)} of {len(families)} families pass the bar (model <= {CREDIBLE}x both priors on every lens)"
+    if failed:
+        text += f"; fail: {', '.join(failed)}"
+    if missing:
+        text += f"; not held out yet: {', '.join(missing)}"
+    return text + "."
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, required=True, help="folder of the hold-out models, logs and results")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder of the hold-out models, logs and results (required unless --table-only)")
+    parser.add_argument("--table-only", type=Path, nargs="+", default=None, metavar="JSON",
+                        help="print one table of these runs' lofo.json files; train and score nothing")
     parser.add_argument("--families", nargs="+", default=None, help="families to hold out (default: every one)")
     parser.add_argument("--jobs", type=int, default=1, help="trainings at a time (default 1)")
     parser.add_argument("--threads", type=int, default=None,
@@ -165,6 +230,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fisheye", type=float, nargs="*", default=[], help="also KB equidistant lenses of these FOVs")
     parser.add_argument("--seed", type=int, default=TEST_SEED, help="test-set seed (default %(default)s, as zero_shot.py)")
     parser.add_argument("--max-depth", type=float, default=MAX_DEPTH)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    train_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    parser = build_parser()
     args = parser.parse_args(own)
 
     from tokenadapt.synthetic.scenes import FAMILIES
@@ -173,6 +246,16 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         parser.error(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
+    if args.table_only is not None:
+        results, source = combine(args.table_only)
+        results = {f: results[f] for f in families if f in results}  # the families' order, not the files'
+        print(table(results))
+        print()
+        print("Rows from: " + "; ".join(f"{f} {source[f]}" for f in results))
+        print(summary(results, families))
+        return 0
+    if args.out is None:
+        parser.error("--out is required (the folder of the hold-out models); or pass --table-only JSON files")
     if args.jobs < 1:
         parser.error(f"--jobs {args.jobs}; expected at least 1")
     if args.threads is not None and args.threads < 1:

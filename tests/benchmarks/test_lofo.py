@@ -1,6 +1,7 @@
 """benchmarks/lofo.py: hold-out trainings (cached), scored against the priors on the family left out."""
 
 import json
+from pathlib import Path
 
 import lofo
 import pytest
@@ -90,3 +91,62 @@ def test_the_table_shows_each_ratio_with_its_interval():
     assert "| 0.50 (0.40-0.60) | 0.50 (0.40-0.60) | yes |" in text
     old = {k: v for k, v in scores.items() if k != "per_image"}  # results written before per-image scores
     assert "| 0.50 | 0.50 | yes |" in lofo.table({"room": {"pinhole 70": {"model": old, "ramp": prior, "mean map": prior}}})
+
+
+COMMITTED = sorted((Path(__file__).resolve().parents[2] / "benchmarks").glob("RESULTS_lofo_s*.json"))
+
+
+def test_table_only_makes_one_table_of_the_committed_runs_and_says_what_is_left(capsys):
+    assert len(COMMITTED) >= 4  # sessions 13, 15, 16 and 17 at least
+    assert lofo.main(["--table-only", *map(str, COMMITTED)]) == 0
+    out = capsys.readouterr().out
+    results, source = lofo.combine(COMMITTED)
+    for family in results:
+        assert f"| {family} | pinhole 70 |" in out and f"{family} {source[family]}" in out
+    assert {"terrain", "clutter", "shaped_room", "street", "room", "corridor"} <= set(results)
+    assert f"{len(results)} of 8 families pass the bar" in out  # every hold-out so far passes
+    missing = [f for f in ("town", "tabletop") if f not in results]
+    assert ("not held out yet: " + ", ".join(missing)) in out if missing else "not held out" not in out
+
+
+def _run(path, family, abs_rel, argv=()):
+    row = {"model": {"abs_rel": abs_rel, "delta1": 0.8}, "ramp": {"abs_rel": 0.2, "delta1": 0.6},
+           "mean map": {"abs_rel": 0.2, "delta1": 0.6}}
+    path.write_text(json.dumps({"argv": ["--out", "x", *argv, "--", "--steps", "9"],
+                                "results": {family: {"pinhole 70": row}}}))
+    return path
+
+
+def test_table_only_says_which_families_fail():
+    assert lofo.combine([]) == ({}, {})
+    text = lofo.summary({"room": {"pinhole 70": {"model": {"abs_rel": 0.18}, "ramp": {"abs_rel": 0.2},
+                                                 "mean map": {"abs_rel": 0.3}}}}, ["room", "town"])
+    assert text == "0 of 2 families pass the bar (model <= 0.8x both priors on every lens); fail: room; not held out yet: town."
+
+
+def test_table_only_refuses_a_family_scored_differently_or_runs_scored_by_other_protocols(tmp_path, capsys):
+    a = _run(tmp_path / "a.json", "room", 0.1)
+    assert lofo.combine([a, _run(tmp_path / "same.json", "room", 0.1)])[1] == {"room": a}  # one run copied twice
+    with pytest.raises(SystemExit, match=f"family 'room' is scored differently in {a} and .*b.json"):
+        lofo.combine([a, _run(tmp_path / "b.json", "room", 0.12)])
+    with pytest.raises(SystemExit, match=r"score by different test protocols \(--n 128 vs 64, --seed 777 vs 3\)"):
+        lofo.combine([a, _run(tmp_path / "c.json", "town", 0.1, ["--n", "64", "--seed", "3"])])
+    assert lofo.combine([a, _run(tmp_path / "d.json", "town", 0.1, ["--families", "town", "--threads", "2"])])[0].keys() \
+        == {"room", "town"}  # settings that do not change the scores may differ
+
+
+@pytest.mark.parametrize(("content", "message"), [
+    (None, "no such file"), ("{nope", "is not JSON"), ('{"results": {}}', "has no 'argv' and 'results'"),
+])
+def test_table_only_names_a_file_it_cannot_read(tmp_path, content, message):
+    path = tmp_path / "lofo.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(SystemExit, match=f"{path}.*{message}.*pass the lofo.json a run of benchmarks/lofo.py wrote"):
+        lofo.main(["--table-only", str(path)])
+
+
+def test_a_run_without_out_or_table_only_is_refused(capsys):
+    with pytest.raises(SystemExit) as info:
+        lofo.main(["--families", "room"])
+    assert info.value.code == 2 and "--out is required" in capsys.readouterr().err
