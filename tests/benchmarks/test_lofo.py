@@ -103,8 +103,13 @@ def test_table_only_makes_one_table_of_the_committed_runs_and_says_what_is_left(
     results, source = lofo.combine(COMMITTED)
     for family in results:
         assert f"| {family} | pinhole 70 |" in out and f"{family} {source[family]}" in out
-    assert {"terrain", "clutter", "shaped_room", "street", "room", "corridor"} <= set(results)
-    assert f"{len(results)} of 8 families pass the bar" in out  # every hold-out so far passes
+    assert {"terrain", "clutter", "shaped_room", "street", "room", "corridor", "town"} <= set(results)
+    ratios = {f: max(r["model"]["abs_rel"] / r[p]["abs_rel"] for p in ("ramp", "mean map"))
+              for f, lenses in results.items() for r in lenses.values()}
+    passed, failed = [f for f, q in ratios.items() if q <= 0.8], [f for f, q in ratios.items() if q > 0.8]
+    assert f"{len(passed)} of 8 families pass the bar" in out
+    assert "town" in failed and "fail: town" in out  # session 18: 1.02x prior (b) held out
+    assert all(f in out.split("fail: ")[1] for f in failed)
     missing = [f for f in ("town", "tabletop") if f not in results]
     assert ("not held out yet: " + ", ".join(missing)) in out if missing else "not held out" not in out
 
