@@ -38,7 +38,8 @@ from pathlib import Path
 from typing import IO
 
 import torch
-from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, score_family
+from result_files import read_run, same_numbers
+from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, credible, score_family
 
 from tokenadapt.recipe.files import save_text
 
@@ -145,10 +146,9 @@ def table(results: dict[str, dict]) -> str:
     for family, lenses in results.items():
         for lens, r in lenses.items():
             m, a, b = r["model"], r["ramp"], r["mean map"]
-            ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
             cells = [family, lens, f"{m['abs_rel']:.3f} / {m['delta1']:.3f}", f"{a['abs_rel']:.3f} / {a['delta1']:.3f}",
                      f"{b['abs_rel']:.3f} / {b['delta1']:.3f}", _ratio(m, a), _ratio(m, b),
-                     "yes" if max(ra, rb) <= CREDIBLE else "no"]
+                     "yes" if credible(r) else "no"]
             if has_ref:
                 ref = r.get("reference")
                 cells.append("" if ref is None else
@@ -171,12 +171,7 @@ def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
     protocol: tuple[Path, dict] | None = None
     for path in paths:
         hint = "pass the lofo.json a run of benchmarks/lofo.py wrote (or its copy in benchmarks/RESULTS_lofo_*.json)"
-        if not path.is_file():
-            raise SystemExit(f"lofo: --table-only {path}: no such file; {hint}")
-        try:
-            saved = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise SystemExit(f"lofo: --table-only {path} is not JSON ({err}); {hint}") from None
+        saved = read_run(path, "lofo: --table-only", hint)
         if not isinstance(saved, dict) or not isinstance(saved.get("results"), dict) or not isinstance(
                 saved.get("argv"), list):
             raise SystemExit(f"lofo: --table-only {path} has no 'argv' and 'results'; {hint}")
@@ -191,7 +186,7 @@ def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
             raise SystemExit(f"lofo: {protocol[0]} and {path} score by different test protocols ({diff}); "
                              "a table compares runs scored alike, so re-score one with the other's settings")
         for family, lenses in saved["results"].items():
-            if family in results and json.dumps(results[family], sort_keys=True) != json.dumps(lenses, sort_keys=True):
+            if family in results and not same_numbers(results[family], lenses):
                 raise SystemExit(f"lofo: family {family!r} is scored differently in {source[family]} and {path}; "
                                  "keep the file of the run you mean")
             results.setdefault(family, lenses)
@@ -201,9 +196,7 @@ def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
 
 def summary(results: dict[str, dict], families: list[str]) -> str:
     """How many of ``families`` pass the bar on every lens scored, and which are not held out yet."""
-    passed = [f for f in families if f in results and all(
-        max(r["model"]["abs_rel"] / r["ramp"]["abs_rel"], r["model"]["abs_rel"] / r["mean map"]["abs_rel"]) <= CREDIBLE
-        for r in results[f].values())]
+    passed = [f for f in families if f in results and all(credible(r) for r in results[f].values())]
     failed = [f for f in families if f in results and f not in passed]
     missing = [f for f in families if f not in results]
     text = f"{len(passed)} of {len(families)} families pass the bar (model <= {CREDIBLE}x both priors on every lens)"

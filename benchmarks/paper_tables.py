@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import torch
+from result_files import read_run, same_numbers
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic.sandbox import load_sandbox_model
@@ -102,24 +103,18 @@ def merge_runs(paths) -> dict[str, dict]:
     """
     merged: dict[str, dict] = {}
     origin: dict[tuple[str, str], str] = {}
+    hint = "pass the JSON an earlier run wrote beside its --out report"
     for path in map(Path, paths):
-        if not path.is_file():
-            raise SystemExit(f"paper_tables: {path}: no such file; pass the JSON an earlier run wrote "
-                             "beside its --out report")
-        try:
-            raw = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise SystemExit(f"paper_tables: {path} is not JSON ({err}); pass the JSON an earlier run "
-                             "wrote beside its --out report") from None
+        raw = read_run(path, "paper_tables:", hint)
         if not isinstance(raw, dict) or not all(isinstance(rows, dict) for rows in raw.values()):
             raise SystemExit(f"paper_tables: {path} is not a paper_tables result (expected "
-                             "{seed: {variant: row}}); pass the JSON an earlier run wrote beside its --out report")
+                             f"{{seed: {{variant: row}}}}); {hint}")
         for seed, rows in raw.items():
             done = merged.setdefault(seed, {})
             for variant, row in rows.items():
                 if variant not in done:
                     done[variant], origin[seed, variant] = row, str(path)
-                elif json.dumps(done[variant], sort_keys=True) != json.dumps(row, sort_keys=True):
+                elif not same_numbers(done[variant], row):
                     raise SystemExit(f"paper_tables: seed {seed} variant {variant!r} differs between "
                                      f"{origin[seed, variant]} and {path}; merge runs of different variants, "
                                      "or drop one of the two files")
@@ -228,7 +223,8 @@ def main() -> None:
                              "may come from different files)")
     parser.add_argument("--out", default="benchmarks/RESULTS_paper.md")
     parser.add_argument("--weights", default=None, help="sandbox weights (default: the shipped model)")
-    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the --out JSON and the --merge files, run nothing")
+    parser.add_argument("--report-only", action="store_true",
+                        help="rewrite the report from the --out JSON and the --merge files, run nothing")
     args = parser.parse_args()
     json_path = Path(args.out).with_suffix(".json")
     merge = args.merge or []

@@ -209,6 +209,12 @@ def save_figure(path: str, rows: list[torch.Tensor], zoom: int = 3) -> None:
                                                        Image.NEAREST).save(path)
 
 
+def credible(row: dict) -> bool:
+    """The bar of issue 15: the model's AbsRel at or below ``CREDIBLE`` x both priors' (a row of ``score_family``)."""
+    model = row["model"]["abs_rel"]
+    return max(model / row["ramp"]["abs_rel"], model / row["mean map"]["abs_rel"]) <= CREDIBLE
+
+
 def _print_table(lens: str, rows: dict[str, dict]) -> None:
     print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
     block = next(iter(rows.values()))["pooled truth"]["block"]
@@ -218,7 +224,7 @@ def _print_table(lens: str, rows: dict[str, dict]) -> None:
     for family, r in rows.items():
         m, a, b, c, d = r["model"], r["ramp"], r["mean map"], r["pooled truth"], r["true zdepth"]
         ra, rb = m["abs_rel"] / a["abs_rel"], m["abs_rel"] / b["abs_rel"]
-        ok = "yes" if max(ra, rb) <= CREDIBLE else "no"
+        ok = "yes" if credible(r) else "no"
         floor = "-" if d is None else f"{d['abs_rel']:.3f} ({d['abs_rel'] / a['abs_rel']:.2f})"
         print(f"| {family} | {m['abs_rel']:.3f} / {m['delta1']:.3f} | {a['abs_rel']:.3f} / {a['delta1']:.3f} | "
               f"{b['abs_rel']:.3f} / {b['delta1']:.3f} | {ra:.2f} | {rb:.2f} | {ok} | "
