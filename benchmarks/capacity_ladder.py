@@ -22,6 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+from result_files import read_run, same_numbers
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic import load_sandbox_model
@@ -87,6 +88,41 @@ def table(results: dict[str, dict], cfg: LadderConfig) -> str:
     return "\n".join(lines)
 
 
+HINT = "pass a results file capacity_ladder.py wrote (--out), or a committed benchmarks/RESULTS_ladder_*.json"
+
+
+def read_results(path: Path, flag: str) -> tuple[dict[str, dict], bool]:
+    """The seed -> row -> result map of a results file, and whether it is a committed one (its seeds under
+    ``"seeds"``, beside what made them); a file of any other shape stops the script, naming it."""
+    data = read_run(path, f"capacity_ladder: {flag}", HINT)
+    committed = isinstance(data, dict) and "seeds" in data
+    seeds = data["seeds"] if committed else data
+    if not isinstance(seeds, dict) or not all(isinstance(rows, dict) and all(isinstance(r, dict) for r in rows.values())
+                                              for rows in seeds.values()):
+        raise SystemExit(f"capacity_ladder: {flag} {path} is not a map of seeds to rows; {HINT}")
+    return seeds, committed
+
+
+def merge(results: dict[str, dict], out: Path, extras: list[tuple[Path, dict[str, dict]]]) -> dict[str, dict]:
+    """``results`` (the rows of ``out``) with the rows of ``extras`` they lack. A seed's row in two files must be the
+    same result (timings aside); two different results under one name are refused, naming both files."""
+    merged = {seed: dict(rows) for seed, rows in results.items()}
+    source = {(seed, row): out for seed, rows in results.items() for row in rows}
+    for path, seeds in extras:
+        for seed, rows in seeds.items():
+            for row, result in rows.items():
+                if row not in merged.setdefault(seed, {}):
+                    merged[seed][row], source[seed, row] = result, path
+                elif not same_numbers(_untimed(merged[seed][row]), _untimed(result)):
+                    raise SystemExit(f"capacity_ladder: seed {seed} row {row!r} differs in {source[seed, row]} and "
+                                     f"{path} (another sandbox, recipe or step budget?); merge files of one experiment")
+    return merged
+
+
+def _untimed(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "seconds"}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -95,13 +131,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"capacity_ladder: unknown rows {unknown}; known: {ROWS}", file=sys.stderr)
         return 2
     rows = ["base", *[r for r in args.rows if r != "base"]]  # gap closed needs the base row
-    results: dict[str, dict] = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    if "seeds" in results:  # a committed results file (benchmarks/RESULTS_ladder_*.json) keeps the seeds there
-        if not args.table_only:
-            print(f"capacity_ladder: --out {args.out} is a committed results file; write new runs to another --out "
-                  "and add it with --merge", file=sys.stderr)
-            return 2
-        results = results["seeds"]
+    results, committed = read_results(args.out, "--out") if args.out.is_file() else ({}, False)
+    if committed and not args.table_only:
+        print(f"capacity_ladder: --out {args.out} is a committed results file; write new runs to another --out "
+              "and add it with --merge", file=sys.stderr)
+        return 2
+    extras = [(path, read_results(path, "--merge")[0]) for path in args.merge]  # read before hours of rows
+    merge(results, args.out, extras)  # and refused now if they disagree with --out
     base_model = None if args.table_only else load_sandbox_model(args.weights)
     if not args.table_only:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -119,13 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             save_text(args.out, json.dumps(results, indent=1, default=float))  # the resume file: never half-written
             print(f"seed {seed} {row}: {done[row]['seconds']:.0f} s", flush=True)
     cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
-    merged = {seed: dict(rows) for seed, rows in results.items()}
-    for extra in args.merge:
-        loaded = json.loads(extra.read_text())
-        # a committed results file (benchmarks/RESULTS_ladder_*.json) keeps the seeds under "seeds"
-        for seed, rows in loaded.get("seeds", loaded).items():
-            merged.setdefault(seed, {}).update({k: v for k, v in rows.items() if k not in merged.get(seed, {})})
-    print(table(merged, cfg))
+    print(table(merge(results, args.out, extras), cfg))
     return 0
 
 

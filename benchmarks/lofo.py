@@ -160,22 +160,49 @@ def table(results: dict[str, dict]) -> str:
 PROTOCOL = ("n", "fov", "fisheye", "seed", "max_depth")  # what makes two runs' scores comparable
 
 
-def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
-    """The results of several runs' ``lofo.json`` files as one, and the file each family's row came from.
+def recipe_of(train_args: list[str]) -> str:
+    """The ``--recipe`` among a run's training arguments (those after ``--``); the trainer's default without one."""
+    from tokenadapt_lab.sandbox_train import SHIPPED_RECIPE
 
-    Every file must score by the same test protocol, and a family scored in two files must have the same numbers
-    there (the same run copied twice); anything else is refused, naming both files.
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--recipe", default=SHIPPED_RECIPE)
+    return parser.parse_known_args([str(a) for a in train_args])[0].recipe
+
+
+def recipe_families(recipe: str) -> list[str]:
+    """The families ``recipe`` trains on, which its hold-outs leave out one at a time."""
+    from tokenadapt_lab.sandbox_train import RECIPES
+
+    if recipe not in RECIPES:
+        raise SystemExit(f"lofo: --recipe {recipe!r} is not a training recipe; use one of {sorted(RECIPES)}")
+    return list(RECIPES[recipe].families or ("room", "street"))
+
+
+def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path], str]:
+    """The results of several runs' ``lofo.json`` files as one, the file each family's row came from, and the recipe.
+
+    Every file must hold out families of the same training recipe and score by the same test protocol, and a family
+    scored in two files must have the same numbers there (the same run copied twice); anything else is refused,
+    naming both files.
     """
     results: dict[str, dict] = {}
     source: dict[str, Path] = {}
     protocol: tuple[Path, dict] | None = None
+    recipe: tuple[Path, str] | None = None
     for path in paths:
         hint = "pass the lofo.json a run of benchmarks/lofo.py wrote (or its copy in benchmarks/RESULTS_lofo_*.json)"
         saved = read_run(path, "lofo: --table-only", hint)
         if not isinstance(saved, dict) or not isinstance(saved.get("results"), dict) or not isinstance(
                 saved.get("argv"), list):
             raise SystemExit(f"lofo: --table-only {path} has no 'argv' and 'results'; {hint}")
-        own = saved["argv"][: saved["argv"].index("--")] if "--" in saved["argv"] else saved["argv"]
+        argv = saved["argv"]
+        own, train_args = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+        this_recipe = recipe_of(train_args)
+        if recipe is None:
+            recipe = (path, this_recipe)
+        elif this_recipe != recipe[1]:
+            raise SystemExit(f"lofo: {recipe[0]} holds out families of recipe {recipe[1]!r} and {path} of "
+                             f"{this_recipe!r}; a table compares hold-outs of one recipe, so pass one recipe's files")
         settings = vars(build_parser().parse_known_args([str(a) for a in own])[0])
         this = {key: settings[key] for key in PROTOCOL}
         if protocol is None:
@@ -191,7 +218,7 @@ def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path]]:
                                  "keep the file of the run you mean")
             results.setdefault(family, lenses)
             source.setdefault(family, path)
-    return results, source
+    return results, source, recipe[1] if recipe is not None else recipe_of([])
 
 
 def summary(results: dict[str, dict], families: list[str]) -> str:
@@ -213,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="folder of the hold-out models, logs and results (required unless --table-only)")
     parser.add_argument("--table-only", type=Path, nargs="+", default=None, metavar="JSON",
                         help="print one table of these runs' lofo.json files; train and score nothing")
-    parser.add_argument("--families", nargs="+", default=None, help="families to hold out (default: every one)")
+    parser.add_argument("--families", nargs="+", default=None,
+                        help="families to hold out (default: every family of the training recipe, --recipe after --)")
     parser.add_argument("--jobs", type=int, default=1, help="trainings at a time (default 1)")
     parser.add_argument("--threads", type=int, default=None,
                         help="threads of each training and of the scoring (default: the usable cores / --jobs, at least 1)")
@@ -235,18 +263,24 @@ def main(argv: list[str] | None = None) -> int:
 
     from tokenadapt.synthetic.scenes import FAMILIES
 
-    families = args.families or list(FAMILIES)
-    unknown = [f for f in families if f not in FAMILIES]
+    unknown = [f for f in args.families or () if f not in FAMILIES]
     if unknown:
         parser.error(f"--families {unknown} are not scene families; use names from {sorted(FAMILIES)}")
     if args.table_only is not None:
-        results, source = combine(args.table_only)
+        results, source, recipe = combine(args.table_only)
+        families = args.families or recipe_families(recipe)
         results = {f: results[f] for f in families if f in results}  # the families' order, not the files'
         print(table(results))
         print()
         print("Rows from: " + "; ".join(f"{f} {source[f]}" for f in results))
-        print(summary(results, families))
+        print(f"Recipe {recipe}: {summary(results, families)}")
         return 0
+    recipe = recipe_of(train_args)
+    families = args.families or recipe_families(recipe)
+    outside = [f for f in families if f not in recipe_families(recipe)]
+    if outside:
+        parser.error(f"--families {outside}: recipe {recipe!r} does not train on them, so holding them out changes "
+                     f"nothing; hold out some of {recipe_families(recipe)}")
     if args.out is None:
         parser.error("--out is required (the folder of the hold-out models); or pass --table-only JSON files")
     if args.jobs < 1:

@@ -1,4 +1,5 @@
-"""What the scripts that combine earlier runs (``lofo.py --table-only``, ``paper_tables.py --merge``) share:
+"""What the scripts that combine earlier runs (``lofo.py --table-only``, ``paper_tables.py --merge``,
+``capacity_ladder.py --merge``) share:
 reading a run's JSON with an error that names the file and the fix, and telling two copies of one row apart
 from two different runs.
 """

@@ -25,6 +25,28 @@ from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
 from tokenadapt_lab.sandbox_train import PRECISIONS, RECIPES, SHIPPED_RECIPE, TARGETS, ResumeError, train_sandbox
 
+FIRST_FAMILIES = ("room", "street")  # a recipe without families trains on these
+
+
+def hold_out(families: tuple[str, ...], held_out: list[str], parser: argparse.ArgumentParser) -> tuple[str, ...]:
+    """``families`` without ``held_out``: the training side of a leave-one-family-out split of the recipe's world.
+
+    Every held-out name must be one of ``families`` (holding out a family the recipe never trains on would change
+    nothing), and at least one family must be left to train on.
+    """
+    try:
+        families_except(held_out)  # unknown names: the registry's message, naming them
+    except ValueError as err:
+        parser.error(f"--hold-out: {err}")
+    absent = [f for f in held_out if f not in families]
+    if absent:
+        parser.error(f"--hold-out {' '.join(absent)}: not among the families this run trains on ({' '.join(families)}); "
+                     "hold out one of those, or name the families with --families")
+    left = tuple(f for f in families if f not in held_out)
+    if not left:
+        parser.error(f"--hold-out {' '.join(held_out)} leaves no family to train on; hold out fewer")
+    return left
+
 
 def main(argv: list[str] | None = None) -> int:
     recipe = argparse.ArgumentParser(add_help=False)
@@ -44,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="scene families to train on (default: the recipe's; 'first': room street); 'all' for every "
                              "registered family")
     parser.add_argument("--hold-out", nargs="+", default=None, metavar="FAMILY",
-                        help="train on every family but these (leave-one-family-out)")
+                        help="train on the recipe's families (or --families) but these (leave-one-family-out)")
     parser.add_argument("--fov-range", type=float, nargs=2, default=defaults.pinhole_fov_range, metavar=("LOW", "HIGH"),
                         help="pinhole horizontal FOV range in degrees (default %(default)s)")
     parser.add_argument("--embed-dim", type=int, default=None, help="ViT width (default: the recipe's)")
@@ -113,10 +135,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--device {args.device}: {str(err).splitlines()[0]}; use cpu, or a device this machine has")
     torch.set_num_threads(args.threads)
     families = defaults.families
-    if args.hold_out:
-        families = families_except(args.hold_out)
-    elif args.families:
+    if args.families:
         families = family_names() if args.families == ["all"] else tuple(args.families)
+        unknown = [f for f in families if f not in family_names()]
+        if unknown:
+            parser.error(f"--families {' '.join(unknown)}: not scene families; use names from "
+                         f"{' '.join(family_names())}, or 'all'")
+    if args.hold_out:
+        families = hold_out(families or FIRST_FAMILIES, args.hold_out, parser)
     model = defaults.model
     if args.embed_dim or args.depth or args.heads:
         depth = args.depth or model.depth

@@ -89,19 +89,26 @@ class SandboxTrainConfig:
         return dataclasses.asdict(self)
 
 
+# every family but avenue, 40-100 deg pinholes, a stride-16 hybrid ViT with a U-Net decoder (2.89 M): the shipped
+# weights' recipe (2.2 h on two CPU threads); held out, towns fail the zero-shot bar (benchmarks/lofo.py) and the other
+# families held out so far pass it (benchmarks/RESULTS.md). fp32 runs at full speed on any CPU; the terrain, clutter and shaped-room
+# hold-outs were trained with --precision bf16 (1.4-1.7x faster where the CPU has AVX512-BF16, about 20x slower where
+# it has not)
+_ZERO_SHOT = SandboxTrainConfig(
+    train_images=48000, families=("room", "street", "shaped_room", "corridor", "clutter", "terrain", "town", "tabletop"),
+    pinhole_fov_range=(40.0, 100.0), steps=16000,
+    model=SandboxConfig(patch_size=16, embed_dim=128, num_heads=2, stem="hybrid", stem_widths=(24, 48, 96, 96),
+                        decoder="unet"))
+
 RECIPES: dict[str, SandboxTrainConfig] = {
     # rooms and streets, 50-80 deg pinholes, a patch-projection ViT + DPT (4.8 M): the first sandbox. It learned its
     # generator: on rooms of an independent renderer it scores no better than an image-independent prior.
     "first": SandboxTrainConfig(),
-    # every family, 40-100 deg pinholes, a stride-16 hybrid ViT with a U-Net decoder (2.89 M): the recipe that
-    # passes the zero-shot bar on held-out families (benchmarks/lofo.py), and the shipped weights' (2.2 h on two CPU
-    # threads). fp32 runs at full speed on any CPU; the terrain, clutter and shaped-room hold-outs were trained with
-    # --precision bf16 (1.4-1.7x faster where the CPU has AVX512-BF16, about 20x slower where it has not)
-    "zero-shot": SandboxTrainConfig(
-        train_images=48000, families=("room", "street", "shaped_room", "corridor", "clutter", "terrain", "town", "tabletop"),
-        pinhole_fov_range=(40.0, 100.0), steps=16000,
-        model=SandboxConfig(patch_size=16, embed_dim=128, num_heads=2, stem="hybrid", stem_widths=(24, 48, 96, 96),
-                            decoder="unet")),
+    "zero-shot": _ZERO_SHOT,
+    # zero-shot with a ninth family, avenue: straight streets with the newer families' variety of texture, light and
+    # sky, seen from 1-2.2 m or raised 3-12 m. Towns held out failed the bar under zero-shot (session 18), and street,
+    # their nearest family, has a fixed look and eye-level cameras only; this recipe tests that account of the failure
+    "zero-shot-9": dataclasses.replace(_ZERO_SHOT, families=(*_ZERO_SHOT.families, "avenue")),
 }
 """Named training recipes; ``scripts/train_sandbox.py --recipe NAME`` starts from one (its flags replace options)."""
 SHIPPED_RECIPE = "zero-shot"

@@ -3,6 +3,7 @@
 import json
 
 import capacity_ladder
+import pytest
 
 
 def _row(fish: float, persp: float = 0.1) -> dict:
@@ -55,3 +56,33 @@ def test_new_runs_are_not_written_into_a_committed_results_file(tmp_path, capsys
     before = committed.read_bytes()
     assert capacity_ladder.main(["--out", str(committed), "--steps", "1"]) == 2
     assert "committed results file" in capsys.readouterr().err and committed.read_bytes() == before
+
+
+def test_a_row_in_two_files_must_be_one_result_timings_aside(tmp_path, capsys):
+    timed = {"0": {"base": {**_row(0.2), "seconds": 3.0}}}
+    again = {"0": {"base": {**_row(0.2), "seconds": 9.0}, "oracle: tokens m=8": _row(0.18)}}
+    assert "| oracle: tokens m=8 | 8 | yes | 0.180 (20%)" in _table(tmp_path, capsys, timed, again)
+    other = {"0": {"base": _row(0.25)}}  # another sandbox's base: its gaps would be measured from the wrong base
+    with pytest.raises(SystemExit, match=r"seed 0 row 'base' differs in .*results0.json and .*results1.json"):
+        _table(tmp_path, capsys, timed, other)
+
+
+@pytest.mark.parametrize(("content", "message"), [
+    (None, "no such file"), ("{nope", "is not JSON"), ('{"0": [1, 2]}', "is not a map of seeds to rows"),
+    ('{"seeds": 3}', "is not a map of seeds to rows"),
+])
+def test_a_merge_file_it_cannot_read_is_named_before_any_row_runs(tmp_path, capsys, content, message):
+    bad, out = tmp_path / "bad.json", tmp_path / "run.json"
+    if content is not None:
+        bad.write_text(content)
+    with pytest.raises(SystemExit, match=f"--merge {bad}.*{message}.*pass a results file capacity_ladder.py wrote"):
+        capacity_ladder.main(["--out", str(out), "--steps", "1", "--merge", str(bad)])
+    assert not out.exists()  # nothing ran
+
+
+def test_an_unreadable_out_file_is_named_and_left_alone(tmp_path):
+    out = tmp_path / "run.json"
+    out.write_text("{half")
+    with pytest.raises(SystemExit, match=f"--out {out} is not JSON"):
+        capacity_ladder.main(["--out", str(out), "--steps", "1"])
+    assert out.read_text() == "{half"

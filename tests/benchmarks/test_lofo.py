@@ -100,30 +100,31 @@ def test_table_only_makes_one_table_of_the_committed_runs_and_says_what_is_left(
     assert len(COMMITTED) >= 4  # sessions 13, 15, 16 and 17 at least
     assert lofo.main(["--table-only", *map(str, COMMITTED)]) == 0
     out = capsys.readouterr().out
-    results, source = lofo.combine(COMMITTED)
+    results, source, recipe = lofo.combine(COMMITTED)
+    assert recipe == "zero-shot" and "Recipe zero-shot: " in out  # every committed run held out a zero-shot family
     for family in results:
         assert f"| {family} | pinhole 70 |" in out and f"{family} {source[family]}" in out
     assert {"terrain", "clutter", "shaped_room", "street", "room", "corridor", "town"} <= set(results)
     ratios = {f: max(r["model"]["abs_rel"] / r[p]["abs_rel"] for p in ("ramp", "mean map"))
               for f, lenses in results.items() for r in lenses.values()}
     passed, failed = [f for f, q in ratios.items() if q <= 0.8], [f for f, q in ratios.items() if q > 0.8]
-    assert f"{len(passed)} of 8 families pass the bar" in out
+    assert f"{len(passed)} of 8 families pass the bar" in out  # zero-shot's eight, not the registry's nine
     assert "town" in failed and "fail: town" in out  # session 18: 1.02x prior (b) held out
     assert all(f in out.split("fail: ")[1] for f in failed)
     missing = [f for f in ("town", "tabletop") if f not in results]
     assert ("not held out yet: " + ", ".join(missing)) in out if missing else "not held out" not in out
 
 
-def _run(path, family, abs_rel, argv=()):
+def _run(path, family, abs_rel, argv=(), train=()):
     row = {"model": {"abs_rel": abs_rel, "delta1": 0.8}, "ramp": {"abs_rel": 0.2, "delta1": 0.6},
            "mean map": {"abs_rel": 0.2, "delta1": 0.6}}
-    path.write_text(json.dumps({"argv": ["--out", "x", *argv, "--", "--steps", "9"],
+    path.write_text(json.dumps({"argv": ["--out", "x", *argv, "--", "--steps", "9", *train],
                                 "results": {family: {"pinhole 70": row}}}))
     return path
 
 
 def test_table_only_says_which_families_fail():
-    assert lofo.combine([]) == ({}, {})
+    assert lofo.combine([]) == ({}, {}, "zero-shot")
     text = lofo.summary({"room": {"pinhole 70": {"model": {"abs_rel": 0.18}, "ramp": {"abs_rel": 0.2},
                                                  "mean map": {"abs_rel": 0.3}}}}, ["room", "town"])
     assert text == "0 of 2 families pass the bar (model <= 0.8x both priors on every lens); fail: room; not held out yet: town."
@@ -138,6 +139,28 @@ def test_table_only_refuses_a_family_scored_differently_or_runs_scored_by_other_
         lofo.combine([a, _run(tmp_path / "c.json", "town", 0.1, ["--n", "64", "--seed", "3"])])
     assert lofo.combine([a, _run(tmp_path / "d.json", "town", 0.1, ["--families", "town", "--threads", "2"])])[0].keys() \
         == {"room", "town"}  # settings that do not change the scores may differ
+
+
+def test_table_only_counts_the_families_of_the_runs_recipe_and_refuses_two_recipes(tmp_path, capsys):
+    nine = _run(tmp_path / "nine.json", "avenue", 0.1, train=["--recipe", "zero-shot-9"])
+    assert lofo.main(["--table-only", str(nine)]) == 0
+    out = capsys.readouterr().out
+    assert "Recipe zero-shot-9: 1 of 9 families pass the bar" in out and out.rstrip().endswith("tabletop.")
+    assert lofo.combine([nine])[2] == "zero-shot-9"
+    eight = _run(tmp_path / "eight.json", "room", 0.1, train=["--recipe=zero-shot"])
+    with pytest.raises(SystemExit, match=f"{nine} holds out families of recipe 'zero-shot-9' and {eight} of 'zero-shot'"):
+        lofo.combine([nine, eight])
+    old = _run(tmp_path / "old.json", "room", 0.1)  # no --recipe: the trainer's default, the shipped recipe
+    assert lofo.combine([eight, old])[2] == "zero-shot"
+
+
+def test_holding_out_a_family_the_recipe_never_trains_on_is_refused_before_training(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        lofo.main(["--out", str(tmp_path / "o"), "--families", "avenue", "--", "--recipe", "zero-shot"])
+    assert info.value.code == 2 and "recipe 'zero-shot' does not train on them" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(SystemExit, match="--recipe 'best' is not a training recipe"):
+        lofo.main(["--out", str(tmp_path / "o"), "--", "--recipe", "best"])
 
 
 @pytest.mark.parametrize(("content", "message"), [

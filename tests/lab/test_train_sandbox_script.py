@@ -9,14 +9,14 @@ from safetensors import safe_open
 def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     out = tmp_path / "s.safetensors"
     assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "16", "--embed-dim", "32", "--depth", "2", "--heads", "2",
-                           "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "terrain", "--stem", "conv",
+                           "--patch-size", "4", "--features", "8", "--augment", "--hold-out", "street", "--stem", "conv",
                            "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
         meta = fh.metadata()
     config, recipe = json.loads(meta["config"]), json.loads(meta["extra"])["recipe"]
     assert (config["patch_size"], config["features"], config["depth"], config["taps"]) == (4, 8, 2, [0, 0, 0, 1])
     assert config["stem"] == "conv"
-    assert recipe["augment"] is not None and "terrain" not in recipe["families"]
+    assert recipe["augment"] is not None and recipe["families"] == ["room"]  # the first recipe's rooms and streets
     assert json.loads(meta["extra"])["device"] == "cpu"
 
 
@@ -39,6 +39,11 @@ def test_flags_are_recorded_in_the_weights(tmp_path, load_script):
     (["--stem-stride", "2"], "stem_stride=2 with stem='patch'"),
     (["--stem", "hybrid", "--decoder", "unet", "--patch-size", "16", "--stem-stride", "2", "--stem-widths", "8", "16"],
      "16 with three"),
+    (["--hold-out", "terrain"], "--hold-out terrain: not among the families this run trains on (room street)"),
+    (["--recipe", "zero-shot", "--hold-out", "avenue"], "--hold-out avenue: not among the families"),
+    (["--hold-out", "room", "street"], "--hold-out room street leaves no family to train on"),
+    (["--hold-out", "bogus"], "held_out=['bogus'] are not scene families"),
+    (["--families", "room", "bogus"], "--families bogus: not scene families"),
 ])
 def test_bad_sizes_are_refused_before_rendering(tmp_path, argv, message, capsys, load_script):
     with pytest.raises(SystemExit) as info:
@@ -113,15 +118,25 @@ def test_a_named_recipe_sets_the_defaults_and_flags_replace_its_options(tmp_path
     from tokenadapt_lab.sandbox_train import RECIPES
 
     zero_shot = RECIPES["zero-shot"]
-    assert zero_shot.families == family_names() and zero_shot.model.stem == "hybrid"
+    assert zero_shot.families == family_names()[:8] and zero_shot.model.stem == "hybrid"
+    assert RECIPES["zero-shot-9"] == dataclasses.replace(zero_shot, families=family_names())  # and avenue
     out = tmp_path / "z.safetensors"
     assert load_script("train_sandbox").main(["--recipe", "zero-shot", "--stem", "hybrid", "--steps", "1", "--train-images", "4",
                                               "--hold-out", "terrain", "--out", str(out)]) == 0
     with safe_open(str(out), "pt") as fh:
         recipe = json.loads(fh.metadata()["extra"])["recipe"]
     expected = dataclasses.replace(zero_shot, steps=1, train_images=4,
-                                   families=tuple(f for f in family_names() if f != "terrain"))
+                                   families=tuple(f for f in family_names()[:8] if f != "terrain"))
     assert recipe == json.loads(json.dumps(expected.to_dict()))  # every other option is the recipe's
+
+
+def test_hold_out_leaves_families_out_of_those_named(tmp_path, load_script):
+    out = tmp_path / "f.safetensors"
+    assert load_script("train_sandbox").main(["--recipe", "first", "--steps", "1", "--train-images", "4", "--embed-dim", "32",
+                                              "--depth", "2", "--heads", "2", "--families", "room", "clutter", "town",
+                                              "--hold-out", "clutter", "--out", str(out)]) == 0
+    with safe_open(str(out), "pt") as fh:
+        assert json.loads(fh.metadata()["extra"])["recipe"]["families"] == ["room", "town"]
 
 
 def test_an_unknown_recipe_is_refused(tmp_path, capsys, load_script):

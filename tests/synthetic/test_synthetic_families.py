@@ -106,13 +106,28 @@ def test_camera_is_outside_every_object(family):
 
 def test_open_families_show_sky_and_new_families_vary_the_look():
     rays, ok = pinhole_rays(90.0, 32, 32)
-    for family in ("street", "terrain", "town"):
+    for family in ("street", "terrain", "town", "avenue"):
         assert any((~render(sample_scene(family, s), rays, ok).hit).any() for s in SEEDS)
-    looks = {(sample_scene("terrain", s).exposure, sample_scene("terrain", s).sky_horizon) for s in range(6)}
-    assert len(looks) == 6
+    for family in ("terrain", "avenue"):
+        looks = {(sample_scene(family, s).exposure, sample_scene(family, s).sky_horizon) for s in range(6)}
+        assert len(looks) == 6
     for family in ("room", "street"):  # the shipped sandbox's world keeps its defaults
         s = sample_scene(family, 0)
         assert s.material_scale is None and s.exposure == 1.0 and s.haze == 0.0 and s.clouds == 0.0
+
+
+def test_avenue_cameras_stand_at_eye_height_or_raised_over_a_street_without_a_crossing():
+    heights = [float(sample_scene("avenue", s).origin[1]) for s in range(40)]
+    assert all(1.0 <= h <= 2.2 or 3.0 <= h <= 12.0 for h in heights)
+    assert 0.2 < sum(h >= 3.0 for h in heights) / len(heights) < 0.6  # about 40% raised
+    for seed in range(6):  # buildings line the street on both sides, and never stand on the carriageway
+        s = sample_scene("avenue", seed)
+        deep = (s.box_hi - s.box_lo)[:, 0] >= 8.0  # buildings (8-25 m deep; vehicles lie along z, at most 2.5 m wide)
+        lo, hi = s.box_lo[deep & (s.box_hi[:, 1] > 2.5)], s.box_hi[deep & (s.box_hi[:, 1] > 2.5)]
+        left, right = hi[:, 0] <= 0, lo[:, 0] >= 0
+        assert (left | right).all() and left.any() and right.any()
+        gap = torch.cat([-hi[left, 0], lo[right, 0]]).min()
+        assert gap >= 3.0 + 1.5  # the narrowest carriageway half width plus pavement
 
 
 def _facing_plane(d: float, **look):

@@ -16,7 +16,7 @@ import torch
 from tokenadapt.synthetic.primitives import Material, Scene, SceneBuilder, camera_pose
 from tokenadapt.synthetic.textures import NOISE, PHOTOS, PROCEDURAL
 
-__all__ = ["SAMPLERS", "sample_clutter", "sample_corridor", "sample_shaped_room", "sample_tabletop",
+__all__ = ["SAMPLERS", "sample_avenue", "sample_clutter", "sample_corridor", "sample_shaped_room", "sample_tabletop",
            "sample_terrain", "sample_town"]
 
 _ANY = list(PROCEDURAL + PHOTOS + NOISE)
@@ -308,6 +308,52 @@ def sample_tabletop(gen: torch.Generator) -> Scene:
     return _finish(b, cam, b.uniform(-180, 180), pitch, b.uniform(-12, 12), "tabletop", False, 0.08)
 
 
+def sample_avenue(gen: torch.Generator) -> Scene:
+    """A straight street with the newer families' variety: any texture, varied light and sky, raised cameras.
+
+    ``street`` keeps the first sandbox's fixed look and eye-level cameras; an avenue has the same
+    kind of geometry (a carriageway along ``z``, kerbs, a row of building blocks on each side with
+    gaps for side streets, trees, lamps and vehicles) with 1-12 storeys, any texture source at
+    0.5-2x world scale, light, exposure, haze and sky drawn as for ``terrain`` and ``town``, and a
+    camera at eye or car height (1-2.2 m) or raised (a bus, a balcony, a pole: 3-12 m) looking
+    along or across the street. No crossing: that is ``town``'s.
+    """
+    b = SceneBuilder(gen)
+    road, walk = b.uniform(3.0, 9.0), b.uniform(1.5, 5.0)  # carriageway half width, pavement width
+    b.plane(_EY, 0.0, _EX, _EZ, b.material(["road", "gravel", "cobbles", "noise_fine", "tiles"], 0.2, _SCALES))
+    length = 110.0
+    for side in (-1.0, 1.0):
+        x0, x1 = sorted((side * road, side * (road + walk)))
+        b.box([x0, 0.0, -length], [x1, 0.15, length], b.material(["tiles", "cobbles", "gravel", "grid"], 0.2, _SCALES))
+        z = -length
+        while z < length:  # building blocks, sometimes with a gap for a side street
+            block, storeys = b.uniform(6.0, 30.0), int(torch.randint(1, 13, (), generator=gen))
+            x_front = side * (road + walk + b.uniform(0.0, 4.0))
+            x_back = x_front + side * b.uniform(8.0, 25.0)
+            b.box([min(x_front, x_back), 0.0, z], [max(x_front, x_back), b.uniform(2.8, 3.6) * storeys, z + block],
+                  b.material(["facade", "facade_glass", "brick_photo", "bricks", "grid", "noise_coarse", "planks"],
+                             0.5, _SCALES))
+            z += block + (b.uniform(6.0, 16.0) if b.uniform(0, 1) < 0.25 else b.uniform(0.0, 1.0))
+        z, spacing = b.uniform(-30, 0), b.uniform(8.0, 25.0)
+        while z < 80.0:  # trees and lamps along the kerb
+            if b.uniform(0, 1) < 0.5:
+                _tree(b, side * (road + 0.8), 0.15, z, b.uniform(0.6, 1.5))
+            else:
+                b.cylinder([side * (road + 0.5), 0.15, z], 0.1, b.uniform(4.0, 9.0), _any(b, 0.2))
+            z += spacing
+    for _ in range(int(torch.randint(0, 14, (), generator=gen))):  # vehicles in the lanes and parked at the kerb
+        x = b.choice([-1.0, 1.0]) * b.uniform(1.2, road - 1.2)
+        _car(b, x, b.uniform(-60, 80), True)
+    raised = b.uniform(0, 1) < 0.4
+    h = b.uniform(3.0, 12.0) if raised else b.uniform(1.0, 2.2)
+    cam = (b.uniform(-(road + walk) + 0.5, road + walk - 0.5), h, b.uniform(-5.0, 5.0))
+    yaw = b.uniform(-40, 40) + (180.0 if b.uniform(0, 1) < 0.5 else 0.0)
+    if b.uniform(0, 1) < 0.25:  # sometimes look across at the buildings
+        yaw = b.uniform(-180, 180)
+    pitch = b.uniform(-40, 5) if raised else b.uniform(-20, 15)
+    return _finish(b, cam, yaw, pitch, b.uniform(-10, 10), "avenue", True, 1.0)
+
+
 SAMPLERS = {
     "shaped_room": sample_shaped_room,
     "corridor": sample_corridor,
@@ -315,5 +361,6 @@ SAMPLERS = {
     "terrain": sample_terrain,
     "town": sample_town,
     "tabletop": sample_tabletop,
+    "avenue": sample_avenue,
 }
 """The families of this module, in the order ``scenes.FAMILIES`` lists them."""
