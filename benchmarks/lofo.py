@@ -39,7 +39,7 @@ from typing import IO
 
 import torch
 from result_files import read_run, same_numbers
-from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, credible, score_family
+from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, credible, ratio_interval, score_family
 
 from tokenadapt.recipe.files import save_text
 
@@ -109,20 +109,6 @@ def score(families: list[str], out: Path, reference: Path | None, n: int, fov: f
                 row["reference"] = score_family(ref, family, camera, n, seed, max_depth)["model"]
             results[family][lens] = row
     return results
-
-
-def ratio_interval(model: list[float | None], prior: list[float | None], draws: int = 2000,
-                   seed: int = 0) -> tuple[float, float]:
-    """95% percentile-bootstrap interval of ``mean(model) / mean(prior)``, the test images resampled in pairs
-    (``per_image`` AbsRel of ``zero_shot.raydist_scores``; images either left unscored are dropped)."""
-    pairs = torch.tensor([(m, p) for m, p in zip(model, prior, strict=True) if m is not None and p is not None],
-                         dtype=torch.float64)  # (n, 2)
-    if len(pairs) < 2:
-        raise ValueError(f"{len(pairs)} images scored by both; a bootstrap interval needs at least 2")
-    draw = pairs[torch.randint(len(pairs), (draws, len(pairs)), generator=torch.Generator().manual_seed(seed))]
-    ratios = draw[..., 0].mean(1) / draw[..., 1].mean(1)  # (draws,)
-    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
-    return lo, hi
 
 
 def _ratio(model: dict, prior: dict) -> str:

@@ -3,6 +3,7 @@
     python benchmarks/zero_shot.py                        # shipped sandbox, every family, 64 images each
     python benchmarks/zero_shot.py --fov 90 --fisheye 160 200 --n 32
     python benchmarks/zero_shot.py --weights my.safetensors --families terrain town
+    python benchmarks/zero_shot.py --families town --n 128 --by-height 2.5   # also split by camera height
 
 For each family it renders ``--n`` images (64 x 64 by default) through a pinhole of ``--fov``
 degrees and, with ``--fisheye``, through equidistant Kannala-Brandt lenses of those fields of
@@ -28,13 +29,18 @@ sound at any angle) on every pixel that hits a surface within ``--max-depth``:
 AbsRel and delta1 are computed per image and averaged. ``model / prior`` is the ratio of AbsRel;
 a model that generalises is clearly better than both priors (ratio <= 0.8, ``credible``). The
 priors see the ground truth, the model only the image: a ratio above 1 means the image did not
-help at all. Renders and the model run on ``--threads`` threads (default one).
+help at all. With ``--by-height`` each family's images are also split into camera-height buckets
+(the camera's height above the ground or floor, cut at the given metres), each bucket's mean AbsRel
+and ratios with 95% bootstrap intervals: whether a family fails from viewpoints its training lacked.
+Renders and the model run on ``--threads`` threads (default one).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import os
 import time
 
@@ -215,6 +221,72 @@ def credible(row: dict) -> bool:
     return max(model / row["ramp"]["abs_rel"], model / row["mean map"]["abs_rel"]) <= CREDIBLE
 
 
+def ratio_interval(model: list[float | None], prior: list[float | None], draws: int = 2000,
+                   seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of ``mean(model) / mean(prior)``, the test images resampled in pairs
+    (``per_image`` AbsRel of ``zero_shot.raydist_scores``; images either left unscored are dropped)."""
+    pairs = torch.tensor([(m, p) for m, p in zip(model, prior, strict=True) if m is not None and p is not None],
+                         dtype=torch.float64)  # (n, 2)
+    if len(pairs) < 2:
+        raise ValueError(f"{len(pairs)} images scored by both; a bootstrap interval needs at least 2")
+    draw = pairs[torch.randint(len(pairs), (draws, len(pairs)), generator=torch.Generator().manual_seed(seed))]
+    ratios = draw[..., 0].mean(1) / draw[..., 1].mean(1)  # (draws,)
+    lo, hi = torch.quantile(ratios, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+    return lo, hi
+
+
+def camera_heights(family: str, camera, n: int, seed: int) -> list[float]:
+    """The camera height of each of ``score_family``'s ``n`` renders: its centre's ``y``, in metres above the ground or
+    floor plane ``y = 0`` of every family (terrain's ground is tilted by at most 6 degrees under the camera)."""
+    from tokenadapt.synthetic import SyntheticDepthDataset
+    from tokenadapt.synthetic.scenes import sample_scene
+
+    data = SyntheticDepthDataset(family, camera, n, seed=seed)
+    return [float(sample_scene(family, data.scene_seed(i)).origin[1]) for i in range(n)]
+
+
+def split_by_height(row: dict, heights: list[float], edges: list[float]) -> list[dict]:
+    """``row`` (of ``score_family``) in camera-height buckets cut at ``edges``: per bucket the images scored by the
+    model and both priors, their mean AbsRel, and the ratios' 95% bootstrap intervals (``ratio_interval``)."""
+    bounds = [0.0, *edges, math.inf]
+    names = ("model", "ramp", "mean map")
+    buckets = []
+    for lo, hi in itertools.pairwise(bounds):
+        keep = [i for i, h in enumerate(heights)
+                if lo <= h < hi and all(row[k]["per_image"][i] is not None for k in names)]
+        bucket: dict = {"heights": [lo, hi], "images": len(keep)}
+        if keep:
+            bucket.update({k: sum(row[k]["per_image"][i] for i in keep) / len(keep) for k in names})
+        if len(keep) >= 2:
+            model = [row["model"]["per_image"][i] for i in keep]
+            bucket["intervals"] = {k: list(ratio_interval(model, [row[k]["per_image"][i] for i in keep]))
+                                   for k in ("ramp", "mean map")}
+        buckets.append(bucket)
+    return buckets
+
+
+def _print_heights(lens: str, rows: dict[str, dict]) -> None:
+    print(f"\n{lens}, by camera height: mean ray-distance AbsRel of the images in each bucket\n")
+    print("| family | camera height | images | model | (a) ramp + bowl | (b) mean map | model / (a) (95% interval) "
+          "| model / (b) (95% interval) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for family, r in rows.items():
+        for bucket in r["by height"]:
+            lo, hi = bucket["heights"]
+            span = f"{lo:g}-{hi:g} m" if hi < math.inf else f">= {lo:g} m"
+            if not bucket["images"]:
+                print(f"| {family} | {span} | 0 | | | | | |")
+                continue
+            m, a, b = bucket["model"], bucket["ramp"], bucket["mean map"]
+            ratios = []
+            for k, prior in (("ramp", a), ("mean map", b)):
+                text = f"{m / prior:.2f}"
+                if "intervals" in bucket:
+                    text += " ({:.2f}-{:.2f})".format(*bucket["intervals"][k])
+                ratios.append(text)
+            print(f"| {family} | {span} | {bucket['images']} | {m:.3f} | {a:.3f} | {b:.3f} | {ratios[0]} | {ratios[1]} |")
+
+
 def _print_table(lens: str, rows: dict[str, dict]) -> None:
     print(f"\n{lens}: ray-distance AbsRel / delta1 after alignment on inverse ray distance\n")
     block = next(iter(rows.values()))["pooled truth"]["block"]
@@ -245,6 +317,10 @@ def score_lenses(model, families: list[str], args: argparse.Namespace) -> dict[s
                                        args.block)
                           for f in families}
         _print_table(lens, results[lens])
+        if args.by_height:
+            for f, row in results[lens].items():
+                row["by height"] = split_by_height(row, camera_heights(f, camera, args.n, args.seed), args.by_height)
+            _print_heights(lens, results[lens])
     if args.figure:
         pinhole = lenses[f"pinhole {args.fov:g}°"]
         save_figure(args.figure, [figure_rows(model, f, pinhole, args.seed, args.max_depth) for f in families])
@@ -272,6 +348,9 @@ def main() -> None:
                         help="score on the model's own training renders instead (the first --n of each family, through "
                              "the cameras it trained with; --weights must record its recipe): whether it fits its "
                              "data at all, the other half of a held-out result")
+    parser.add_argument("--by-height", type=float, nargs="+", default=None, metavar="METRES",
+                        help="also score the images in camera-height buckets cut at these heights (e.g. 2.5: eye level "
+                             "and below, raised above): whether a family fails from viewpoints its training lacked")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument("--figure", default=None,
@@ -294,6 +373,11 @@ def main() -> None:
     if args.weights is not None and not os.path.isfile(args.weights):
         raise SystemExit(f"--weights {args.weights!r} is not a file; pass a file written by scripts/train_sandbox.py "
                          "(or leave --weights out for the shipped sandbox)")
+    if args.by_height is not None and (any(h <= 0 for h in args.by_height) or args.by_height != sorted(set(args.by_height))):
+        raise SystemExit(f"--by-height {' '.join(f'{h:g}' for h in args.by_height)}; expected increasing heights in "
+                         "metres above 0, e.g. --by-height 2.5")
+    if args.training_set and args.by_height:
+        raise SystemExit("--by-height splits the test renders by camera height; leave it out with --training-set")
     if args.training_set and (args.weights is None or args.fisheye or args.texture_jitter):
         raise SystemExit("--training-set scores the renders a model trained on: pass --weights (a file written by "
                          "scripts/train_sandbox.py) and no --fisheye or --texture-jitter")

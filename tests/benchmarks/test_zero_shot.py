@@ -129,3 +129,44 @@ def test_true_zdepth_is_the_floor_of_a_perfect_z_model_and_is_left_out_past_90_d
     assert 0.02 < row["true zdepth"]["abs_rel"] < row["ramp"]["abs_rel"]  # not 0: z-disparity is not inverse ray distance
     wide = KannalaBrandt.equidistant(200, 32, 32)
     assert zero_shot.score_family(PerfectZ(data["depth"]), "room", wide, 3, 5, 80.0)["true zdepth"] is None
+
+
+def test_split_by_height_averages_each_bucket_and_drops_unscored_images():
+    def scores(values):
+        return {"abs_rel": 0.0, "per_image": values}
+
+    row = {"model": scores([0.1, 0.2, None, 0.3, 0.5]), "ramp": scores([0.2, 0.4, 0.3, 0.6, 0.5]),
+           "mean map": scores([0.4, 0.4, 0.4, 0.4, 1.0])}
+    low, high = zero_shot.split_by_height(row, [1.5, 2.0, 1.8, 6.0, 9.0], [2.5])
+    assert low["heights"] == [0.0, 2.5] and high["heights"] == [2.5, float("inf")]
+    assert low["images"] == 2 and low["model"] == pytest.approx(0.15) and low["ramp"] == pytest.approx(0.3)
+    assert low["intervals"]["ramp"] == pytest.approx([0.5, 0.5])  # every image at half the prior: no spread
+    assert high["images"] == 2 and high["mean map"] == pytest.approx(0.7)
+    empty = zero_shot.split_by_height(row, [1.5, 2.0, 1.8, 6.0, 9.0], [1.0, 20.0])[0]
+    assert empty == {"heights": [0.0, 1.0], "images": 0}
+
+
+def test_camera_heights_are_those_of_the_scored_scenes():
+    from tokenadapt.synthetic.scenes import sample_scene
+
+    camera = Pinhole.from_fov(70, 16, 16)
+    data = SyntheticDepthDataset("avenue", camera, 6, seed=5)
+    heights = zero_shot.camera_heights("avenue", camera, 6, 5)
+    assert heights == [float(sample_scene("avenue", data.scene_seed(i)).origin[1]) for i in range(6)]
+    assert all(1.0 <= h <= 12.0 for h in heights)
+
+
+def test_main_splits_by_height_and_refuses_bad_edges(tmp_path, monkeypatch, capsys):
+    weights = save_sandbox_model(SandboxDepthModel(SandboxConfig(embed_dim=32, depth=2, num_heads=2, taps=(0, 0, 1, 1),
+                                                                 features=8)), tmp_path / "w.safetensors")
+    out = tmp_path / "zs.json"
+    base = ["zero_shot.py", "--weights", str(weights), "--families", "town", "--n", "6", "--size", "32"]
+    monkeypatch.setattr(sys, "argv", [*base, "--by-height", "2.5", "--json", str(out)])
+    zero_shot.main()
+    buckets = json.loads(out.read_text())["results"]["pinhole 70°"]["town"]["by height"]
+    assert [b["heights"][0] for b in buckets] == [0.0, 2.5] and sum(b["images"] for b in buckets) == 6
+    assert "| town | 0-2.5 m |" in capsys.readouterr().out
+    for edges in (["3", "2"], ["0"], ["2", "2"]):
+        monkeypatch.setattr(sys, "argv", [*base, "--by-height", *edges])
+        with pytest.raises(SystemExit, match="expected increasing heights in metres above 0"):
+            zero_shot.main()
