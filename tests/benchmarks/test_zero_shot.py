@@ -170,3 +170,19 @@ def test_main_splits_by_height_and_refuses_bad_edges(tmp_path, monkeypatch, caps
         monkeypatch.setattr(sys, "argv", [*base, "--by-height", *edges])
         with pytest.raises(SystemExit, match="expected increasing heights in metres above 0"):
             zero_shot.main()
+
+
+def test_the_committed_session_19_runs_say_what_results_md_says():
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[2] / "benchmarks"
+
+    def rows(name: str) -> dict:
+        return json.loads((bench / name).read_text())["results"]["pinhole 70°"]
+
+    town = rows("RESULTS_zero_shot_s19_town9_step4000.json")["town"]  # towns held out under zero-shot-9, step 4,000
+    ratios = [town["model"]["abs_rel"] / town[p]["abs_rel"] for p in ("ramp", "mean map")]
+    assert [round(r, 2) for r in ratios] == [0.54, 0.71] and zero_shot.credible(town)
+    assert [b["images"] for b in town["by height"]] == [88, 40]
+    avenue = rows("RESULTS_zero_shot_s19_shipped.json")["avenue"]  # the shipped model never trained on avenues
+    assert zero_shot.credible(avenue) and round(avenue["model"]["abs_rel"] / avenue["mean map"]["abs_rel"], 2) == 0.60
