@@ -42,6 +42,7 @@ from result_files import read_run, same_numbers
 from zero_shot import CREDIBLE, MAX_DEPTH, TEST_FOV, TEST_SEED, credible, ratio_interval, score_family
 
 from tokenadapt.recipe.files import save_text
+from tokenadapt.synthetic import DEFAULT_FAMILIES
 
 REPO = Path(__file__).resolve().parents[1]
 TRAINER = REPO / "scripts" / "train_sandbox.py"
@@ -161,7 +162,7 @@ def recipe_families(recipe: str) -> list[str]:
 
     if recipe not in RECIPES:
         raise SystemExit(f"lofo: --recipe {recipe!r} is not a training recipe; use one of {sorted(RECIPES)}")
-    return list(RECIPES[recipe].families or ("room", "street"))
+    return list(RECIPES[recipe].families or DEFAULT_FAMILIES)
 
 
 def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path], str]:

@@ -20,12 +20,10 @@ from pathlib import Path
 
 import torch
 
-from tokenadapt.synthetic import families_except, family_names
+from tokenadapt.synthetic import DEFAULT_FAMILIES, families_except, family_names
 from tokenadapt.synthetic.sandbox import SandboxDepthModel, default_weights_path
 from tokenadapt_lab.augment import AugmentConfig
 from tokenadapt_lab.sandbox_train import PRECISIONS, RECIPES, SHIPPED_RECIPE, TARGETS, ResumeError, train_sandbox
-
-FIRST_FAMILIES = ("room", "street")  # a recipe without families trains on these
 
 
 def hold_out(families: tuple[str, ...], held_out: list[str], parser: argparse.ArgumentParser) -> tuple[str, ...]:
@@ -142,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--families {' '.join(unknown)}: not scene families; use names from "
                          f"{' '.join(family_names())}, or 'all'")
     if args.hold_out:
-        families = hold_out(families or FIRST_FAMILIES, args.hold_out, parser)
+        families = hold_out(families or DEFAULT_FAMILIES, args.hold_out, parser)
     model = defaults.model
     if args.embed_dim or args.depth or args.heads:
         depth = args.depth or model.depth

@@ -13,7 +13,7 @@ the sandbox trainer are the lab's (``tokenadapt_lab``), not the library's.
 (torch.Size([3, 32, 32]), torch.bool)
 """
 
-from tokenadapt.synthetic.dataset import SyntheticDepthDataset, families_except, random_pinhole
+from tokenadapt.synthetic.dataset import DEFAULT_FAMILIES, SyntheticDepthDataset, families_except, random_pinhole
 from tokenadapt.synthetic.primitives import SceneBuilder
 from tokenadapt.synthetic.raycast import RenderOutput, camera_rays, render, render_camera
 from tokenadapt.synthetic.sandbox import (
@@ -37,6 +37,7 @@ from tokenadapt.synthetic.scenes import (
 from tokenadapt.synthetic.textures import NOISE, PHOTOS, PROCEDURAL, TEXTURES, texture_bank
 
 __all__ = [
+    "DEFAULT_FAMILIES",
     "FAMILIES",
     "NOISE",
     "PHOTOS",

@@ -12,7 +12,12 @@ from torch.utils.data import Dataset
 from tokenadapt.synthetic.raycast import camera_rays, render
 from tokenadapt.synthetic.scenes import FAMILIES, sample_scene
 
-__all__ = ["RENDERS_FORMAT", "CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole"]
+__all__ = [
+    "DEFAULT_FAMILIES", "RENDERS_FORMAT", "CameraSpec", "SyntheticDepthDataset", "families_except", "random_pinhole",
+]
+
+DEFAULT_FAMILIES = ("room", "street")
+"""The families ``"mixed"`` cycles through when none are given: the world the first sandbox was trained on."""
 
 RENDERS_FORMAT = "tokenadapt.renders"
 """The ``format`` metadata of a file ``SyntheticDepthDataset.stack_cached`` writes."""
@@ -69,8 +74,8 @@ class SyntheticDepthDataset(Dataset):
         camera: a camera, or a function of a ``torch.Generator`` that returns one per item.
         n: number of items.
         seed: selects the scenes; use different seeds for training and evaluation sets.
-        families: the families ``"mixed"`` cycles through; ``None`` means ``("room", "street")``
-            (even items rooms, odd items streets, the world the shipped sandbox was trained
+        families: the families ``"mixed"`` cycles through; ``None`` means ``DEFAULT_FAMILIES``,
+            ``("room", "street")`` (even items rooms, odd items streets, the world the first sandbox was trained
             on). Leave-one-family-out: ``families=families_except(name)`` for training and
             ``family=name`` for the test.
 
@@ -96,7 +101,7 @@ class SyntheticDepthDataset(Dataset):
         if n < 0:
             raise ValueError(f"n={n} must be >= 0")
         self.family, self.camera, self.n, self.seed = family, camera, int(n), int(seed)
-        self.families: tuple[str, ...] = (family,) if family != "mixed" else (families or ("room", "street"))
+        self.families: tuple[str, ...] = (family,) if family != "mixed" else (families or DEFAULT_FAMILIES)
         self._fixed_rays = None if callable(camera) and not hasattr(camera, "unproject") else camera_rays(camera)
 
     def __len__(self) -> int:
