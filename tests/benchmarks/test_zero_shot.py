@@ -2,6 +2,7 @@
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -172,38 +173,35 @@ def test_main_splits_by_height_and_refuses_bad_edges(tmp_path, monkeypatch, caps
             zero_shot.main()
 
 
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def committed_rows(name: str) -> dict:
+    """The pinhole rows of a committed ``zero_shot.py --json`` file in benchmarks/."""
+    return json.loads((BENCHMARKS / name).read_text())["results"]["pinhole 70°"]
+
+
+def committed_ratios(row: dict) -> list[float]:
+    """Model / prior (a) and model / prior (b), rounded as RESULTS.md writes them."""
+    return [round(row["model"]["abs_rel"] / row[p]["abs_rel"], 2) for p in ("ramp", "mean map")]
+
+
 def test_the_committed_session_19_runs_say_what_results_md_says():
-    from pathlib import Path
-
-    bench = Path(__file__).resolve().parents[2] / "benchmarks"
-
-    def rows(name: str) -> dict:
-        return json.loads((bench / name).read_text())["results"]["pinhole 70°"]
-
-    town = rows("RESULTS_zero_shot_s19_town9_step4000.json")["town"]  # towns held out under zero-shot-9, step 4,000
-    ratios = [town["model"]["abs_rel"] / town[p]["abs_rel"] for p in ("ramp", "mean map")]
-    assert [round(r, 2) for r in ratios] == [0.54, 0.71] and zero_shot.credible(town)
+    # towns held out under zero-shot-9, step 4,000
+    town = committed_rows("RESULTS_zero_shot_s19_town9_step4000.json")["town"]
+    assert committed_ratios(town) == [0.54, 0.71] and zero_shot.credible(town)
     assert [b["images"] for b in town["by height"]] == [88, 40]
-    avenue = rows("RESULTS_zero_shot_s19_shipped.json")["avenue"]  # the shipped model never trained on avenues
+    avenue = committed_rows("RESULTS_zero_shot_s19_shipped.json")["avenue"]  # the shipped model never saw avenues
     assert zero_shot.credible(avenue) and round(avenue["model"]["abs_rel"] / avenue["mean map"]["abs_rel"], 2) == 0.60
 
 
 def test_the_committed_session_20_runs_say_what_results_md_says():
-    from pathlib import Path
-
-    bench = Path(__file__).resolve().parents[2] / "benchmarks"
-
-    def rows(name: str) -> dict:
-        return json.loads((bench / name).read_text())["results"]["pinhole 70°"]
-
-    def ratios(row: dict) -> list[float]:
-        return [round(row["model"]["abs_rel"] / row[p]["abs_rel"], 2) for p in ("ramp", "mean map")]
-
     # towns held out under zero-shot-9: the snapshots, then the recipe's final weights on all nine families
-    assert ratios(rows("RESULTS_zero_shot_s20_town9_step8000.json")["town"]) == [0.43, 0.57]
-    assert ratios(rows("RESULTS_zero_shot_s20_town9_step12000.json")["town"]) == [0.39, 0.51]
-    final = rows("RESULTS_zero_shot_s20_town9_final_all.json")
-    assert ratios(final["town"]) == [0.39, 0.52] and [b["images"] for b in final["town"]["by height"]] == [88, 40]
+    assert committed_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step8000.json")["town"]) == [0.43, 0.57]
+    assert committed_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step12000.json")["town"]) == [0.39, 0.51]
+    final = committed_rows("RESULTS_zero_shot_s20_town9_final_all.json")
+    assert committed_ratios(final["town"]) == [0.39, 0.52]
+    assert [b["images"] for b in final["town"]["by height"]] == [88, 40]
     assert len(final) == 9 and all(zero_shot.credible(row) for row in final.values())
     town = final["town"]
     assert sum(m > b for m, b in zip(town["model"]["per_image"], town["mean map"]["per_image"])) == 8
