@@ -205,3 +205,14 @@ def test_the_committed_session_20_runs_say_what_results_md_says():
     assert len(final) == 9 and all(zero_shot.credible(row) for row in final.values())
     town = final["town"]
     assert sum(m > b for m, b in zip(town["model"]["per_image"], town["mean map"]["per_image"])) == 8
+
+
+def test_the_committed_session_21_blind_test_says_what_results_md_says():
+    # town and avenue held out under zero-shot-9, step 4,000: towns where session 18's zero-shot hold-out stood then
+    rows = committed_rows("RESULTS_zero_shot_s21_town_avenue_step4000.json")
+    assert committed_ratios(rows["town"]) == [0.84, 1.11] and not zero_shot.credible(rows["town"])
+    assert committed_ratios(rows["avenue"]) == [0.85, 0.92] and not zero_shot.credible(rows["avenue"])
+    assert [b["images"] for b in rows["avenue"]["by height"]] == [76, 52]
+    avenue = rows["avenue"]
+    assert sum(m > b for m, b in zip(avenue["model"]["per_image"], avenue["mean map"]["per_image"])) == 51
+

@@ -139,6 +139,23 @@ def test_hold_out_leaves_families_out_of_those_named(tmp_path, load_script):
         assert json.loads(fh.metadata()["extra"])["recipe"]["families"] == ["room", "town"]
 
 
+def test_town_and_avenue_held_out_of_zero_shot_9_train_what_town_held_out_of_zero_shot_trains(load_script):
+    # why session 21's blind test retrained session 18's model: the two recipes differ by avenue alone
+    import argparse
+    import dataclasses
+
+    from tokenadapt_lab.sandbox_train import RECIPES
+
+    script, parser = load_script("train_sandbox"), argparse.ArgumentParser()
+
+    def without(recipe: str, held_out: list[str]) -> dict:
+        cfg = RECIPES[recipe]
+        return dataclasses.replace(cfg, families=script.hold_out(cfg.families, held_out, parser)).to_dict()
+
+    assert without("zero-shot-9", ["town", "avenue"]) == without("zero-shot", ["town"])
+    assert without("zero-shot-9", ["town"]) != without("zero-shot", ["town"])
+
+
 def test_an_unknown_recipe_is_refused(tmp_path, capsys, load_script):
     with pytest.raises(SystemExit) as info:
         load_script("train_sandbox").main(["--recipe", "best", "--out", str(tmp_path / "s.safetensors")])
