@@ -107,7 +107,9 @@ RECIPES: dict[str, SandboxTrainConfig] = {
     "zero-shot": _ZERO_SHOT,
     # zero-shot with a ninth family, avenue: straight streets with the newer families' variety of texture, light and
     # sky, seen from 1-2.2 m or raised 3-12 m. Towns held out failed the bar under zero-shot (session 18), and street,
-    # their nearest family, has a fixed look and eye-level cameras only; this recipe tests that account of the failure
+    # their nearest family, has a fixed look and eye-level cameras only; this recipe tests that account of the failure.
+    # Held out under it, towns pass (session 20); held out together with avenue, they train the model of town held out
+    # under zero-shot, which fails (sessions 18 and 21)
     "zero-shot-9": dataclasses.replace(_ZERO_SHOT, families=(*_ZERO_SHOT.families, "avenue")),
 }
 """Named training recipes; ``scripts/train_sandbox.py --recipe NAME`` starts from one (its flags replace options)."""

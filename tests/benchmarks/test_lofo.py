@@ -181,21 +181,22 @@ def test_a_run_without_out_or_table_only_is_refused(capsys):
     assert info.value.code == 2 and "--out is required" in capsys.readouterr().err
 
 
-TOWN_A, TOWN_B = 0.39, 0.52  # towns held out under zero-shot-9, step 16,000 (session 20)
+NINE_RATIOS = {"town": [0.39, 0.52], "tabletop": [0.58, 0.59]}  # held out under zero-shot-9, step 16,000 (sessions 20, 21)
 NINE = sorted((Path(__file__).resolve().parents[2] / "benchmarks").glob("RESULTS_lofo9_s*.json"))
 
 
 def test_table_only_of_the_committed_zero_shot_9_runs_counts_nine_families(capsys):
-    assert NINE  # session 20: towns held out under zero-shot-9
+    assert NINE  # sessions 20 and 21: town, then tabletop held out under zero-shot-9
     assert lofo.main(["--table-only", *map(str, NINE)]) == 0
     out = capsys.readouterr().out
     results, _, recipe = lofo.combine(NINE)
-    assert recipe == "zero-shot-9" and "town" in results
-    town = results["town"]["pinhole 70"]
-    ratios = [town["model"]["abs_rel"] / town[p]["abs_rel"] for p in ("ramp", "mean map")]
-    assert [round(r, 2) for r in ratios] == [TOWN_A, TOWN_B]  # what RESULTS.md session 20 says
+    assert recipe == "zero-shot-9" and set(NINE_RATIOS) <= set(results)
     passed = [f for f, lenses in results.items() if all(zero_shot.credible(r) for r in lenses.values())]
     assert f"Recipe zero-shot-9: {len(passed)} of 9 families pass the bar" in out
-    assert ("town" in passed) == (max(ratios) <= 0.8)
+    for family, expected in NINE_RATIOS.items():  # what RESULTS.md sessions 20 and 21 say
+        row = results[family]["pinhole 70"]
+        ratios = [row["model"]["abs_rel"] / row[p]["abs_rel"] for p in ("ramp", "mean map")]
+        assert [round(r, 2) for r in ratios] == expected
+        assert (family in passed) == (max(ratios) <= 0.8)
     with pytest.raises(SystemExit, match="holds out families of recipe"):
         lofo.combine([*NINE, *COMMITTED])  # the zero-shot runs make a table of their own
