@@ -217,7 +217,6 @@ def test_the_committed_session_21_blind_test_says_what_results_md_says():
     assert sum(m > b for m, b in zip(avenue["model"]["per_image"], avenue["mean map"]["per_image"])) == 51
 
 
-
 def test_the_committed_session_21_tabletop_snapshots_say_what_results_md_says():
     # tabletop held out under zero-shot-9 (the final weights are in RESULTS_lofo9_s21.json, tested in test_lofo)
     ratios = [committed_ratios(committed_rows(f"RESULTS_zero_shot_s21_tabletop9_step{n}.json")["tabletop"])
