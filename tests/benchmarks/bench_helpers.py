@@ -1,4 +1,5 @@
-"""Helpers of the benchmark tests: tiny model specs and CPU stand-ins for the two GPU calls."""
+"""Helpers of the benchmark tests: tiny model specs, CPU stand-ins for the two GPU calls, and readers of the
+committed zero-shot scores."""
 
 import time
 
@@ -27,3 +28,15 @@ def fake_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(devices, "cuda_time_ms", time_ms)
     monkeypatch.setattr(devices, "cuda_peak_bytes", lambda fn: (0, overhead.profile_forward(fn)[0]))
     monkeypatch.setattr(devices, "cuda_memory", lambda: (0, 0))
+
+
+def prior_ratios(row: dict, digits: int | None = 2) -> list[float]:
+    """Model / prior (a) and model / prior (b) of a zero-shot or lofo row, rounded as RESULTS.md writes them
+    (``digits=None``: unrounded, for comparing with the bar)."""
+    ratios = [row["model"]["abs_rel"] / row[p]["abs_rel"] for p in ("ramp", "mean map")]
+    return ratios if digits is None else [round(r, digits) for r in ratios]
+
+
+def images_worse_than_mean_map(row: dict) -> int:
+    """How many test images the model scores worse on than prior (b), the mean map."""
+    return sum(m > b for m, b in zip(row["model"]["per_image"], row["mean map"]["per_image"]))

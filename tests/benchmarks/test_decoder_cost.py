@@ -1,14 +1,11 @@
 """benchmarks/decoder_cost.py on tiny random models (seconds, CPU, offline)."""
 
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 pytest.importorskip("transformers")
 pytest.importorskip("peft")
-sys.path.insert(0, str(Path(__file__).parent))  # the test helpers beside this file
 
 import decoder_cost
 import overhead

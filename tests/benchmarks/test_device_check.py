@@ -12,7 +12,6 @@ import pytest
 import torch
 
 pytest.importorskip("transformers")
-sys.path.insert(0, str(Path(__file__).parent))  # the test helpers beside this file
 
 import device_check as dc
 from bench_helpers import TINY, fake_cuda

@@ -1,14 +1,11 @@
 """The GPU measurements of overhead.py / train_cost.py, run on the CPU with the two GPU calls replaced."""
 
 import contextlib
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 pytest.importorskip("transformers")
-sys.path.insert(0, str(Path(__file__).parent))  # the test helpers beside this file
 
 import devices
 import overhead

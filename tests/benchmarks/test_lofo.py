@@ -6,6 +6,7 @@ from pathlib import Path
 import lofo
 import pytest
 import zero_shot
+from bench_helpers import prior_ratios
 
 TINY = ["--recipe", "first", "--steps", "2", "--train-images", "8", "--embed-dim", "32", "--depth", "2", "--heads", "2"]
 
@@ -195,8 +196,7 @@ def test_table_only_of_the_committed_zero_shot_9_runs_counts_nine_families(capsy
     assert f"Recipe zero-shot-9: {len(passed)} of 9 families pass the bar" in out
     for family, expected in NINE_RATIOS.items():  # what RESULTS.md sessions 20 and 21 say
         row = results[family]["pinhole 70"]
-        ratios = [row["model"]["abs_rel"] / row[p]["abs_rel"] for p in ("ramp", "mean map")]
-        assert [round(r, 2) for r in ratios] == expected
-        assert (family in passed) == (max(ratios) <= 0.8)
+        assert prior_ratios(row) == expected
+        assert (family in passed) == (max(prior_ratios(row, digits=None)) <= 0.8)
     with pytest.raises(SystemExit, match="holds out families of recipe"):
         lofo.combine([*NINE, *COMMITTED])  # the zero-shot runs make a table of their own

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 import zero_shot
+from bench_helpers import images_worse_than_mean_map, prior_ratios
 
 from tokenadapt.fisheye import Pinhole
 from tokenadapt.synthetic import SyntheticDepthDataset
@@ -181,44 +182,37 @@ def committed_rows(name: str) -> dict:
     return json.loads((BENCHMARKS / name).read_text())["results"]["pinhole 70°"]
 
 
-def committed_ratios(row: dict) -> list[float]:
-    """Model / prior (a) and model / prior (b), rounded as RESULTS.md writes them."""
-    return [round(row["model"]["abs_rel"] / row[p]["abs_rel"], 2) for p in ("ramp", "mean map")]
-
-
 def test_the_committed_session_19_runs_say_what_results_md_says():
     # towns held out under zero-shot-9, step 4,000
     town = committed_rows("RESULTS_zero_shot_s19_town9_step4000.json")["town"]
-    assert committed_ratios(town) == [0.54, 0.71] and zero_shot.credible(town)
+    assert prior_ratios(town) == [0.54, 0.71] and zero_shot.credible(town)
     assert [b["images"] for b in town["by height"]] == [88, 40]
     avenue = committed_rows("RESULTS_zero_shot_s19_shipped.json")["avenue"]  # the shipped model never saw avenues
-    assert zero_shot.credible(avenue) and round(avenue["model"]["abs_rel"] / avenue["mean map"]["abs_rel"], 2) == 0.60
+    assert zero_shot.credible(avenue) and prior_ratios(avenue)[1] == 0.60
 
 
 def test_the_committed_session_20_runs_say_what_results_md_says():
     # towns held out under zero-shot-9: the snapshots, then the recipe's final weights on all nine families
-    assert committed_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step8000.json")["town"]) == [0.43, 0.57]
-    assert committed_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step12000.json")["town"]) == [0.39, 0.51]
+    assert prior_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step8000.json")["town"]) == [0.43, 0.57]
+    assert prior_ratios(committed_rows("RESULTS_zero_shot_s20_town9_step12000.json")["town"]) == [0.39, 0.51]
     final = committed_rows("RESULTS_zero_shot_s20_town9_final_all.json")
-    assert committed_ratios(final["town"]) == [0.39, 0.52]
+    assert prior_ratios(final["town"]) == [0.39, 0.52]
     assert [b["images"] for b in final["town"]["by height"]] == [88, 40]
     assert len(final) == 9 and all(zero_shot.credible(row) for row in final.values())
-    town = final["town"]
-    assert sum(m > b for m, b in zip(town["model"]["per_image"], town["mean map"]["per_image"])) == 8
+    assert images_worse_than_mean_map(final["town"]) == 8
 
 
 def test_the_committed_session_21_blind_test_says_what_results_md_says():
     # town and avenue held out under zero-shot-9, step 4,000: towns where session 18's zero-shot hold-out stood then
     rows = committed_rows("RESULTS_zero_shot_s21_town_avenue_step4000.json")
-    assert committed_ratios(rows["town"]) == [0.84, 1.11] and not zero_shot.credible(rows["town"])
-    assert committed_ratios(rows["avenue"]) == [0.85, 0.92] and not zero_shot.credible(rows["avenue"])
+    assert prior_ratios(rows["town"]) == [0.84, 1.11] and not zero_shot.credible(rows["town"])
+    assert prior_ratios(rows["avenue"]) == [0.85, 0.92] and not zero_shot.credible(rows["avenue"])
     assert [b["images"] for b in rows["avenue"]["by height"]] == [76, 52]
-    avenue = rows["avenue"]
-    assert sum(m > b for m, b in zip(avenue["model"]["per_image"], avenue["mean map"]["per_image"])) == 51
+    assert images_worse_than_mean_map(rows["avenue"]) == 51
 
 
 def test_the_committed_session_21_tabletop_snapshots_say_what_results_md_says():
     # tabletop held out under zero-shot-9 (the final weights are in RESULTS_lofo9_s21.json, tested in test_lofo)
-    ratios = [committed_ratios(committed_rows(f"RESULTS_zero_shot_s21_tabletop9_step{n}.json")["tabletop"])
+    ratios = [prior_ratios(committed_rows(f"RESULTS_zero_shot_s21_tabletop9_step{n}.json")["tabletop"])
               for n in (4000, 8000, 12000)]
     assert ratios == [[0.69, 0.70], [0.66, 0.67], [0.57, 0.58]]
