@@ -216,3 +216,10 @@ def test_the_committed_session_21_tabletop_snapshots_say_what_results_md_says():
     ratios = [prior_ratios(committed_rows(f"RESULTS_zero_shot_s21_tabletop9_step{n}.json")["tabletop"])
               for n in (4000, 8000, 12000)]
     assert ratios == [[0.69, 0.70], [0.66, 0.67], [0.57, 0.58]]
+
+
+def test_the_committed_session_22_clutter_snapshots_say_what_results_md_says():
+    # clutter held out under zero-shot-9 (the final weights are in RESULTS_lofo9_s22.json, tested in test_lofo)
+    rows = [committed_rows(f"RESULTS_zero_shot_s22_clutter9_step{n}.json")["clutter"] for n in (4000, 8000, 12000)]
+    assert [prior_ratios(row) for row in rows] == [[0.93, 0.88], [0.86, 0.81], [0.81, 0.76]]
+    assert [images_worse_than_mean_map(row) for row in rows] == [30, 32, 27]
