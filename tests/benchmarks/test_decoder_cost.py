@@ -1,6 +1,5 @@
 """benchmarks/decoder_cost.py on tiny random models (seconds, CPU, offline)."""
 
-
 import pytest
 import torch
 

@@ -211,15 +211,16 @@ def test_the_committed_session_21_blind_test_says_what_results_md_says():
     assert images_worse_than_mean_map(rows["avenue"]) == 51
 
 
-def test_the_committed_session_21_tabletop_snapshots_say_what_results_md_says():
-    # tabletop held out under zero-shot-9 (the final weights are in RESULTS_lofo9_s21.json, tested in test_lofo)
-    ratios = [prior_ratios(committed_rows(f"RESULTS_zero_shot_s21_tabletop9_step{n}.json")["tabletop"])
-              for n in (4000, 8000, 12000)]
-    assert ratios == [[0.69, 0.70], [0.66, 0.67], [0.57, 0.58]]
+SNAPSHOTS = {  # zero-shot-9 hold-outs at steps 4,000, 8,000 and 12,000 (their final weights: test_lofo): the ratios to
+    # the priors, and the images worse than (b) where RESULTS.md counts them (session 22 on)
+    ("RESULTS_zero_shot_s21_tabletop9_step{}.json", "tabletop"): ([[0.69, 0.70], [0.66, 0.67], [0.57, 0.58]], None),
+    ("RESULTS_zero_shot_s22_clutter9_step{}.json", "clutter"): ([[0.93, 0.88], [0.86, 0.81], [0.81, 0.76]], [30, 32, 27]),
+}
 
 
-def test_the_committed_session_22_clutter_snapshots_say_what_results_md_says():
-    # clutter held out under zero-shot-9 (the final weights are in RESULTS_lofo9_s22.json, tested in test_lofo)
-    rows = [committed_rows(f"RESULTS_zero_shot_s22_clutter9_step{n}.json")["clutter"] for n in (4000, 8000, 12000)]
-    assert [prior_ratios(row) for row in rows] == [[0.93, 0.88], [0.86, 0.81], [0.81, 0.76]]
-    assert [images_worse_than_mean_map(row) for row in rows] == [30, 32, 27]
+@pytest.mark.parametrize(("pattern", "family"), SNAPSHOTS)
+def test_the_committed_zero_shot_9_snapshots_say_what_results_md_says(pattern, family):
+    rows = [committed_rows(pattern.format(n))[family] for n in (4000, 8000, 12000)]
+    ratios, worse = SNAPSHOTS[pattern, family]
+    assert [prior_ratios(row) for row in rows] == ratios
+    assert worse is None or [images_worse_than_mean_map(row) for row in rows] == worse
