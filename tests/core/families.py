@@ -21,6 +21,18 @@ from torch import nn
 Build = Callable[[], nn.Module]
 
 
+def hf_checkpointing(model: nn.Module, **kwargs: Any) -> None:
+    """Turn on a Hugging Face model's activation checkpointing under the name its transformers has.
+
+    transformers 5 renamed ``gradient_checkpointing_enable`` (deprecated, to go in v6) to
+    ``activation_checkpointing_enable``; the extra ``hf`` allows both (transformers>=4.40).
+    """
+    if hasattr(model, "activation_checkpointing_enable"):
+        model.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs or None)
+    else:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs or None)
+
+
 def _timm_run(model: nn.Module, images: torch.Tensor, attentions: bool = False) -> Any:
     return model(images), model.forward_intermediates(images, intermediates_only=True)
 

@@ -3,7 +3,7 @@ and swaps that last one call. Expectations are built by indexing, independently 
 
 import pytest
 import torch
-from families import CASES, features, siglip2_inputs
+from families import CASES, features, hf_checkpointing, siglip2_inputs
 from torch import nn
 
 import tokenadapt as ta
@@ -179,7 +179,7 @@ def test_swaps_survive_gradient_checkpointing(name):
     if case.library == "timm":
         model.set_grad_checkpointing(True)
     else:
-        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        hf_checkpointing(model, use_reentrant=False)
     torch.testing.assert_close(grad(), plain)
 
 

@@ -6,6 +6,7 @@ import pickle
 import pytest
 import timm
 import torch
+from families import hf_checkpointing
 from torch import nn
 
 import tokenadapt as ta
@@ -204,7 +205,7 @@ def test_hf_gradient_checkpointing_gives_same_gradients():
         return tokens["default"].grad.clone()
 
     plain = grad()
-    model.gradient_checkpointing_enable()
+    hf_checkpointing(model)
     torch.testing.assert_close(grad(), plain)
 
 
