@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import warnings
 
 import pytest
 import torch
@@ -215,7 +216,9 @@ def test_lora_refuses_mixed_batches_and_switches_between_sets():
     adapter, x = _build("generic_sandbox")
     tokens = _attach(adapter, "lora", name="l1")
     _perturb(tokens, "l1", seed=1)
-    ta.add_calibration_tokens(adapter.model, m=2, name="l2", decoder_kind="lora", decoder_rank=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a second set is no "multiple adapters" surprise to the user
+        ta.add_calibration_tokens(adapter.model, m=2, name="l2", decoder_kind="lora", decoder_rank=2)
     _perturb(tokens, "l2", seed=2)
     tokens.use("l1")
     first = _run(adapter, x)

@@ -5,6 +5,7 @@ See `tokenadapt.decoder` for the two kinds and what switching guarantees.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -146,7 +147,9 @@ class DecoderAdapters(nn.Module):
         holder = self._holder if self._holder is not None else self._build_holder()
         flags = [(p, p.requires_grad) for p in holder.parameters()]
         config = peft.LoraConfig(r=cfg.rank, lora_alpha=cfg.alpha, lora_dropout=0.0, target_modules=self._holder_names)
-        peft.inject_adapter_in_model(config, holder, adapter_name=name)
+        with warnings.catch_warnings():  # a second named set is what sets are for; PEFT warns of "multiple adapters"
+            warnings.filterwarnings("ignore", message="Already found a `peft_config` attribute", category=UserWarning)
+            peft.inject_adapter_in_model(config, holder, adapter_name=name)
         for param, flag in flags:  # PEFT freezes everything but the adapters; the base keeps its own flags
             param.requires_grad_(flag)
         for layer in self._lora_layers():
