@@ -1,6 +1,7 @@
 """The GPU measurements of overhead.py / train_cost.py, run on the CPU with the two GPU calls replaced."""
 
 import contextlib
+import warnings
 
 import pytest
 import torch
@@ -49,7 +50,10 @@ def test_compiled_graphs_counts_graph_breaks_as_explain_does():
 def test_tokens_compile_without_graph_breaks_the_model_does_not_have(monkeypatch):
     fake_cuda(monkeypatch)
     base, tok, tokens = overhead.device_pair(TINY["da"], "cpu", m=4)
-    r = overhead.measure_device(base, tok, tokens, SIZE["da"], rounds=2, batch=1, compile_backend="eager", warmup=1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = overhead.measure_device(base, tok, tokens, SIZE["da"], rounds=2, batch=1, compile_backend="eager", warmup=1)
+    assert not [w for w in caught if "Dynamo detected" in str(w.message)]  # e.g. tracing through a functools.cache
     assert r["graph_breaks"] == {"base": 0, "off": 0, "on": 0} and r["extra_graph_breaks"] == 0
     assert r["recompiles_while_timed"] == 0  # the off / on switch reuses its two compiled graphs
     assert r["mode"] == "compile:eager" and r["warmup_s"]["on"] > 0

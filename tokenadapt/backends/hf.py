@@ -115,15 +115,30 @@ def _is_hf(model: nn.Module) -> bool:
     return _library_name(model) is not None
 
 
-@functools.cache
+_ARG_NAMES: dict[type[nn.Module], tuple[str, ...]] = {}
+
+
 def _arg_names(cls: type[nn.Module]) -> tuple[str, ...]:
-    """Names of a layer's positional parameters after ``(self, hidden_states)``."""
-    params = list(inspect.signature(cls.forward).parameters.values())[2:]
-    return tuple(p.name for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD))
+    """Names of a layer's positional parameters after ``(self, hidden_states)``.
+
+    Cached in a plain dict that `_spec` fills, so a compiled forward only reads it
+    (Dynamo would trace through a ``functools.cache`` and warn of silent incorrectness).
+    """
+    names = _ARG_NAMES.get(cls)
+    if names is None:
+        params = list(inspect.signature(cls.forward).parameters.values())[2:]
+        names = _ARG_NAMES[cls] = tuple(p.name for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD))
+    return names
+
+
+def _spec(items: tuple[nn.Module, ...], dim: int, patch: int | None = None) -> BlockSpec:
+    for layer in items:
+        _arg_names(type(layer))
+    return BlockSpec(items, dim, "hf", _extend, _check_split, patch)
 
 
 def _as_kwargs(block: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
-    names = _arg_names(type(block))  # type: ignore[arg-type]  # classes hash by identity
+    names = _arg_names(type(block))
     if len(args) > len(names):
         raise NotImplementedError(f"{type(block).__name__} got {len(args)} positional arguments; expected at most {names}")
     return {**dict(zip(names, args)), **kwargs}
@@ -244,7 +259,7 @@ def _several(model: nn.Module, known: list[tuple[str, nn.ModuleList]], order: tu
             "Add a token set per encoder with blocks=[...] on each encoder instead"
         )
     items = tuple(layer for _, _, layers in ranked for layer in layers)
-    return BlockSpec(items, next(iter(dims.values())), "hf", _extend, _check_split)
+    return _spec(items, next(iter(dims.values())))
 
 
 def _resolve(model: nn.Module) -> BlockSpec:
@@ -260,7 +275,7 @@ def _resolve(model: nn.Module) -> BlockSpec:
     known = [(n, m) for n, m in lists if all(type(layer).__name__ in _LAYERS for layer in m)]
     if len(known) == 1:
         items = tuple(known[0][1])
-        return BlockSpec(items, infer_dim(items), "hf", _extend, _check_split, _patch_size(model))
+        return _spec(items, infer_dim(items), _patch_size(model))
     if len(known) > 1 and name in _SEVERAL:
         return _several(model, known, _SEVERAL[name])
     classes = sorted({type(layer).__name__ for _, m in lists for layer in m})
