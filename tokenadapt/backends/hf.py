@@ -132,6 +132,7 @@ def _arg_names(cls: type[nn.Module]) -> tuple[str, ...]:
 
 
 def _spec(items: tuple[nn.Module, ...], dim: int, patch: int | None = None) -> BlockSpec:
+    """The spec of these Hugging Face layers, their argument names cached first (`_arg_names`)."""
     for layer in items:
         _arg_names(type(layer))
     return BlockSpec(items, dim, "hf", _extend, _check_split, patch)
