@@ -216,6 +216,8 @@ SNAPSHOTS = {  # zero-shot-9 hold-outs at steps 4,000, 8,000 and 12,000 (their f
     ("RESULTS_zero_shot_s21_tabletop9_step{}.json", "tabletop"): ([[0.69, 0.70], [0.66, 0.67], [0.57, 0.58]], None),
     ("RESULTS_zero_shot_s22_clutter9_step{}.json", "clutter"): ([[0.93, 0.88], [0.86, 0.81], [0.81, 0.76]], [30, 32, 27]),
     ("RESULTS_zero_shot_s23_terrain9_step{}.json", "terrain"): ([[0.84, 0.86], [0.76, 0.78], [0.72, 0.73]], [35, 25, 18]),
+    ("RESULTS_zero_shot_s24_shaped_room9_step{}.json", "shaped_room"): (
+        [[0.88, 0.82], [0.84, 0.78], [0.75, 0.70]], [32, 25, 16]),
 }
 
 
