@@ -218,6 +218,7 @@ SNAPSHOTS = {  # zero-shot-9 hold-outs at steps 4,000, 8,000 and 12,000 (their f
     ("RESULTS_zero_shot_s23_terrain9_step{}.json", "terrain"): ([[0.84, 0.86], [0.76, 0.78], [0.72, 0.73]], [35, 25, 18]),
     ("RESULTS_zero_shot_s24_shaped_room9_step{}.json", "shaped_room"): (
         [[0.88, 0.82], [0.84, 0.78], [0.75, 0.70]], [32, 25, 16]),
+    ("RESULTS_zero_shot_s25_room9_step{}.json", "room"): ([[0.72, 0.71], [0.60, 0.59], [0.55, 0.54]], [39, 24, 18]),
 }
 
 
