@@ -11,6 +11,7 @@ TORCH := torch==2.14.1 torchvision==0.29.1
 .PHONY: demo quickstart test install clean
 
 $(BIN)/.installed: pyproject.toml lab/pyproject.toml
+	test -d $(VENV) || $(PY) scripts/check_install_space.py
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q $(TORCH)
