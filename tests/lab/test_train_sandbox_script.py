@@ -171,3 +171,25 @@ def test_the_shipped_weights_record_the_shipped_recipe():
 
     recorded = sandbox_metadata(default_weights_path())["recipe"]
     assert recorded == json.loads(json.dumps(RECIPES[SHIPPED_RECIPE].to_dict()))
+
+
+def test_avenue_held_out_of_zero_shot_9_trains_the_zero_shot_recipe(tmp_path, load_script):
+    """Why session 26 scored the weights shipped since b16f5ad (``zero-shot``, sha256 5909b05c...) as the avenue
+    hold-out of ``zero-shot-9`` instead of retraining: the command ``lofo.py`` runs for it builds exactly the
+    ``zero-shot`` recipe (the same eight families in the same order, the same seed and options), and training is
+    deterministic on one CPU kind (session 20 reproduced session 19 bit for bit)."""
+    from tokenadapt_lab.sandbox_train import RECIPES
+
+    script, built = load_script("train_sandbox"), []
+
+    def capture(cfg, **_):
+        built.append(cfg)
+        raise SystemExit(0)  # stop before anything renders
+
+    script.train_sandbox = capture
+    with pytest.raises(SystemExit):
+        script.main(["--recipe", "zero-shot-9", "--hold-out", "avenue", "--out", str(tmp_path / "a.safetensors"),
+                     "--threads", "2", "--snapshot-every", "2000", "--resume"])
+    assert len(built) == 1 and not any(tmp_path.iterdir())
+    assert built[0].to_dict() == RECIPES["zero-shot"].to_dict()
+    assert built[0].families == RECIPES["zero-shot"].families and "avenue" in RECIPES["zero-shot-9"].families
