@@ -184,13 +184,13 @@ def test_a_run_without_out_or_table_only_is_refused(capsys):
 
 NINE_RATIOS = {  # zero-shot-9, step 16,000 (sessions 20-26; avenue's model is the zero-shot recipe's, session 26)
     "town": [0.39, 0.52], "tabletop": [0.58, 0.59], "clutter": [0.78, 0.73], "terrain": [0.69, 0.71],
-    "shaped_room": [0.73, 0.68], "room": [0.54, 0.54], "avenue": [0.55, 0.60],
+    "shaped_room": [0.73, 0.68], "room": [0.54, 0.54], "avenue": [0.55, 0.60], "street": [0.37, 0.62],
 }
 NINE = sorted((Path(__file__).resolve().parents[2] / "benchmarks").glob("RESULTS_lofo9_s*.json"))
 
 
 def test_table_only_of_the_committed_zero_shot_9_runs_counts_nine_families(capsys):
-    assert NINE  # sessions 20-26: town, tabletop, clutter, terrain, shaped rooms, rooms, avenue held out of zero-shot-9
+    assert NINE  # sessions 20-26: town, tabletop, clutter, terrain, shaped rooms, rooms, avenue, street held out of zero-shot-9
     assert lofo.main(["--table-only", *map(str, NINE)]) == 0
     out = capsys.readouterr().out
     results, _, recipe = lofo.combine(NINE)
