@@ -147,12 +147,18 @@ def table(results: dict[str, dict]) -> str:
 PROTOCOL = ("n", "fov", "fisheye", "seed", "max_depth")  # what makes two runs' scores comparable
 
 
-def recipe_of(train_args: list[str]) -> str:
-    """The ``--recipe`` among a run's training arguments (those after ``--``); the trainer's default without one."""
+UNRECORDED_RECIPE = "zero-shot"
+"""The recipe of a committed ``lofo.json`` that names none: files written before ``lofo.py`` recorded ``recipe``
+held out ``zero-shot`` families, whatever the trainer's default was then or is now."""
+
+
+def recipe_of(train_args: list[str], default: str | None = None) -> str:
+    """The ``--recipe`` among a run's training arguments (those after ``--``); without one, ``default``, or the
+    trainer's (``SHIPPED_RECIPE``) when that is ``None``."""
     from tokenadapt_lab.sandbox_train import SHIPPED_RECIPE
 
     parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--recipe", default=SHIPPED_RECIPE)
+    parser.add_argument("--recipe", default=SHIPPED_RECIPE if default is None else default)
     return parser.parse_known_args([str(a) for a in train_args])[0].recipe
 
 
@@ -184,7 +190,10 @@ def combine(paths: list[Path]) -> tuple[dict[str, dict], dict[str, Path], str]:
             raise SystemExit(f"lofo: --table-only {path} has no 'argv' and 'results'; {hint}")
         argv = saved["argv"]
         own, train_args = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-        this_recipe = recipe_of(train_args)
+        recorded = saved.get("recipe")
+        if recorded is not None and not isinstance(recorded, str):
+            raise SystemExit(f"lofo: --table-only {path} has recipe {recorded!r}, not a recipe's name; {hint}")
+        this_recipe = recorded or recipe_of(train_args, default=UNRECORDED_RECIPE)
         if recipe is None:
             recipe = (path, this_recipe)
         elif this_recipe != recipe[1]:
@@ -290,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     # atomic: an earlier run's results stay whole until replaced
     save_text(args.out / "lofo.md", f"`python benchmarks/lofo.py {' '.join(argv)}`\n\n{text}\n")
     save_text(args.out / "lofo.json",
-              json.dumps({"argv": argv, "threads": threads, "train_seconds": seconds, "results": results}, indent=1))
+              json.dumps({"argv": argv, "recipe": recipe, "threads": threads, "train_seconds": seconds,
+                          "results": results}, indent=1))
     return 0
 
 

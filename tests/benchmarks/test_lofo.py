@@ -17,6 +17,7 @@ def test_trains_each_hold_out_once_and_scores_the_family_it_never_saw(tmp_path, 
     assert lofo.main([*base, "--jobs", "2", "--fisheye", "160", "--", *TINY]) == 0
     saved = json.loads((out / "lofo.json").read_text())
     assert saved["threads"] == max(1, lofo.usable_cores() // 2)  # the cores shared out among the jobs
+    assert saved["recipe"] == "first"  # recorded, so the file keeps saying it when the trainer's default changes
     assert f"--threads {saved['threads']} --recipe first" in capsys.readouterr().out
     assert set(saved["train_seconds"]) == {"room", "street"}
     for family in ("room", "street"):
@@ -117,16 +118,16 @@ def test_table_only_makes_one_table_of_the_committed_runs_and_says_what_is_left(
     assert ("not held out yet: " + ", ".join(missing)) in out if missing else "not held out" not in out
 
 
-def _run(path, family, abs_rel, argv=(), train=()):
+def _run(path, family, abs_rel, argv=(), train=(), **fields):
     row = {"model": {"abs_rel": abs_rel, "delta1": 0.8}, "ramp": {"abs_rel": 0.2, "delta1": 0.6},
            "mean map": {"abs_rel": 0.2, "delta1": 0.6}}
     path.write_text(json.dumps({"argv": ["--out", "x", *argv, "--", "--steps", "9", *train],
-                                "results": {family: {"pinhole 70": row}}}))
+                                "results": {family: {"pinhole 70": row}}, **fields}))
     return path
 
 
 def test_table_only_says_which_families_fail():
-    assert lofo.combine([]) == ({}, {}, "zero-shot")
+    assert lofo.combine([])[:2] == ({}, {})
     text = lofo.summary({"room": {"pinhole 70": {"model": {"abs_rel": 0.18}, "ramp": {"abs_rel": 0.2},
                                                  "mean map": {"abs_rel": 0.3}}}}, ["room", "town"])
     assert text == "0 of 2 families pass the bar (model <= 0.8x both priors on every lens); fail: room; not held out yet: town."
@@ -152,8 +153,22 @@ def test_table_only_counts_the_families_of_the_runs_recipe_and_refuses_two_recip
     eight = _run(tmp_path / "eight.json", "room", 0.1, train=["--recipe=zero-shot"])
     with pytest.raises(SystemExit, match=f"{nine} holds out families of recipe 'zero-shot-9' and {eight} of 'zero-shot'"):
         lofo.combine([nine, eight])
-    old = _run(tmp_path / "old.json", "room", 0.1)  # no --recipe: the trainer's default, the shipped recipe
+    old = _run(tmp_path / "old.json", "room", 0.1)  # no --recipe and none recorded: a file from before lofo.py recorded it
     assert lofo.combine([eight, old])[2] == "zero-shot"
+
+
+def test_a_recorded_recipe_wins_and_unrecorded_files_stay_zero_shot_when_the_shipped_recipe_changes(tmp_path, monkeypatch):
+    from tokenadapt_lab import sandbox_train
+
+    old = _run(tmp_path / "old.json", "room", 0.1)
+    recorded = _run(tmp_path / "new.json", "room", 0.1, recipe="zero-shot-9")  # trained by the default, recorded
+    for shipped in ("zero-shot", "zero-shot-9"):
+        monkeypatch.setattr(sandbox_train, "SHIPPED_RECIPE", shipped)
+        assert lofo.combine([old])[2] == "zero-shot" and lofo.combine([recorded])[2] == "zero-shot-9"
+        assert lofo.combine([])[2] == shipped  # nothing to read: the trainer's default
+    bad = _run(tmp_path / "bad.json", "room", 0.1, recipe=["zero-shot"])
+    with pytest.raises(SystemExit, match=r"bad.json has recipe \['zero-shot'\], not a recipe's name"):
+        lofo.combine([bad])
 
 
 def test_holding_out_a_family_the_recipe_never_trains_on_is_refused_before_training(tmp_path, capsys):
