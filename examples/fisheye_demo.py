@@ -2,7 +2,7 @@
 
 1. renders perspective training images (rooms and streets) and loads the sandbox depth model
    (a 2.89M stride-16 hybrid ViT with a U-Net decoder, trained on 40-100 degree pinhole renders of every
-   scene family only: ``RECIPES["zero-shot"]``; trained on first use if its weights are missing),
+   scene family only: ``RECIPES["zero-shot-9"]``; trained on first use if its weights are missing),
 2. trains calibration tokens self-supervised on the perspective renders only (paper Eq. 3),
 3. trains the full fine-tuning baseline with the same loss and data,
 4. evaluates base / +tokens / rectify / fine-tune on held-out *ray-cast* fisheye renders of both

@@ -1,6 +1,6 @@
 """Train the sandbox depth model on pinhole renders and write its safetensors weights.
 
-    python scripts/train_sandbox.py --threads 2   # the shipped recipe, zero-shot (2.2 h on this 2-core CPU)
+    python scripts/train_sandbox.py --threads 2   # the shipped recipe, zero-shot-9 (2.6 h on this 2-core CPU)
     python scripts/train_sandbox.py --recipe zero-shot --out zs.safetensors --snapshot-every 2000 --resume
     python scripts/train_sandbox.py --steps 50 --train-images 200 --out /tmp/s.safetensors
     python scripts/train_sandbox.py ... --snapshot-every 2000 --resume   # go on from the last snapshot, exactly

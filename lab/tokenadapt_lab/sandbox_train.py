@@ -89,11 +89,11 @@ class SandboxTrainConfig:
         return dataclasses.asdict(self)
 
 
-# every family but avenue, 40-100 deg pinholes, a stride-16 hybrid ViT with a U-Net decoder (2.89 M): the shipped
-# weights' recipe (2.2 h on two CPU threads); held out, towns fail the zero-shot bar (benchmarks/lofo.py) and the other
-# families held out so far pass it (benchmarks/RESULTS.md). fp32 runs at full speed on any CPU; the terrain, clutter and shaped-room
-# hold-outs were trained with --precision bf16 (1.4-1.7x faster where the CPU has AVX512-BF16, about 20x slower where
-# it has not)
+# every family but avenue, 40-100 deg pinholes, a stride-16 hybrid ViT with a U-Net decoder (2.89 M): the weights
+# shipped in sessions 14-28 (2.2 h on two CPU threads); held out, towns fail the zero-shot bar (benchmarks/lofo.py)
+# and the other six families held out pass it (benchmarks/RESULTS.md). fp32 runs at full speed on any CPU; the
+# terrain, clutter and shaped-room hold-outs were trained with --precision bf16 (1.4-1.7x faster where the CPU has
+# AVX512-BF16, about 20x slower where it has not)
 _ZERO_SHOT = SandboxTrainConfig(
     train_images=48000, families=("room", "street", "shaped_room", "corridor", "clutter", "terrain", "town", "tabletop"),
     pinhole_fov_range=(40.0, 100.0), steps=16000,
@@ -108,12 +108,13 @@ RECIPES: dict[str, SandboxTrainConfig] = {
     # zero-shot with a ninth family, avenue: straight streets with the newer families' variety of texture, light and
     # sky, seen from 1-2.2 m or raised 3-12 m. Towns held out failed the bar under zero-shot (session 18), and street,
     # their nearest family, has a fixed look and eye-level cameras only; this recipe tests that account of the failure.
-    # Held out under it, towns pass (session 20); held out together with avenue, they train the model of town held out
-    # under zero-shot, which fails (sessions 18 and 21)
+    # Held out under it, every family passes (sessions 20-28; corridors at their step-12,000 snapshot); held out
+    # together with avenue, towns train the model of town held out under zero-shot, which fails (sessions 18 and 21).
+    # The shipped weights' recipe since session 28 (about 2.6 h on two CPU threads)
     "zero-shot-9": dataclasses.replace(_ZERO_SHOT, families=(*_ZERO_SHOT.families, "avenue")),
 }
 """Named training recipes; ``scripts/train_sandbox.py --recipe NAME`` starts from one (its flags replace options)."""
-SHIPPED_RECIPE = "zero-shot"
+SHIPPED_RECIPE = "zero-shot-9"
 """The recipe of the shipped weights (``default_weights_path()``): what ``train_sandbox()`` trains without a config."""
 
 

@@ -231,3 +231,23 @@ def test_the_committed_zero_shot_9_snapshots_say_what_results_md_says(pattern, f
     ratios, worse = SNAPSHOTS[pattern, family]
     assert [prior_ratios(row) for row in rows] == ratios
     assert worse is None or [images_worse_than_mean_map(row) for row in rows] == worse
+
+
+SHIP = {  # session 28, on unseen scenes of all nine families: model / (a), model / (b), and the families failing the bar
+    "zero_shot": (  # shipped in sessions 14-28
+        {"room": [0.52, 0.51], "street": [0.32, 0.52], "shaped_room": [0.66, 0.61],
+         "corridor": [0.38, 0.38], "clutter": [0.76, 0.71], "terrain": [0.56, 0.57],
+         "town": [0.38, 0.5], "tabletop": [0.55, 0.56], "avenue": [0.55, 0.6]}, []),
+    "zero_shot_9": (  # shipped since
+        {"room": [0.51, 0.5], "street": [0.31, 0.52], "shaped_room": [0.67, 0.62],
+         "corridor": [0.39, 0.39], "clutter": [0.77, 0.73], "terrain": [0.55, 0.56],
+         "town": [0.35, 0.47], "tabletop": [0.55, 0.55], "avenue": [0.49, 0.53]}, []),
+}
+
+
+@pytest.mark.parametrize("name", SHIP)
+def test_the_committed_session_28_ship_says_what_results_md_says(name):
+    rows = committed_rows(f"RESULTS_zero_shot_s28_{name}_all.json")
+    ratios, failing = SHIP[name]
+    assert len(rows) == 9 and {f: prior_ratios(row) for f, row in rows.items()} == ratios
+    assert [f for f, row in rows.items() if not zero_shot.credible(row)] == failing

@@ -1,9 +1,9 @@
 """Scene families: procedural worlds as a few tensors of primitives, deterministic by seed.
 
 A family is a sampler ``torch.Generator -> Scene`` registered under a name (``FAMILIES``).
-``room`` and ``street`` are the world the shipped sandbox was trained on; the others
+``room`` and ``street`` are the world the first sandbox was trained on; the others
 (``tokenadapt.synthetic.families``) widen it so that a model trained on all families but one
-can be tested on the one it never saw:
+can be tested on the one it never saw (the shipped sandbox trains on all nine):
 
 - ``room``: a closed rectangular room with furniture-like boxes, balls and cylinders;
 - ``street``: a straight street of building blocks, lamps, trees and cars, open to the sky;
