@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from result_files import read_run, same_numbers
+from result_files import SANDBOX_KEY, check_sandbox, one_sandbox, read_run, same_numbers, sandbox_sha256
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic import load_sandbox_model
@@ -105,7 +105,8 @@ def read_results(path: Path, flag: str) -> tuple[dict[str, dict], bool]:
 
 def merge(results: dict[str, dict], out: Path, extras: list[tuple[Path, dict[str, dict]]]) -> dict[str, dict]:
     """``results`` (the rows of ``out``) with the rows of ``extras`` they lack. A seed's row in two files must be the
-    same result (timings aside); two different results under one name are refused, naming both files."""
+    same result (timings aside); two different results under one name are refused, naming both files, and so are
+    rows of two sandboxes (each row records its weights' SHA-256)."""
     merged = {seed: dict(rows) for seed, rows in results.items()}
     source = {(seed, row): out for seed, rows in results.items() for row in rows}
     for path, seeds in extras:
@@ -116,7 +117,14 @@ def merge(results: dict[str, dict], out: Path, extras: list[tuple[Path, dict[str
                 elif not same_numbers(_untimed(merged[seed][row]), _untimed(result)):
                     raise SystemExit(f"capacity_ladder: seed {seed} row {row!r} differs in {source[seed, row]} and "
                                      f"{path} (another sandbox, recipe or step budget?); merge files of one experiment")
+    one_sandbox([(str(source[seed, row]), result) for seed, rows in merged.items() for row, result in rows.items()],
+                "capacity_ladder:")
     return merged
+
+
+def recorded_sandbox(results: dict[str, dict]) -> str | None:
+    """The weights digest the rows of ``results`` (one sandbox's, as ``merge`` left them) record, if any."""
+    return next((r.get(SANDBOX_KEY) for rows in results.values() for r in rows.values()), None)
 
 
 def _untimed(result: dict) -> dict:
@@ -137,7 +145,11 @@ def main(argv: list[str] | None = None) -> int:
               "and add it with --merge", file=sys.stderr)
         return 2
     extras = [(path, read_results(path, "--merge")[0]) for path in args.merge]  # read before hours of rows
-    merge(results, args.out, extras)  # and refused now if they disagree with --out
+    merged = merge(results, args.out, extras)  # and refused now if they disagree with --out
+    digest = None
+    if not args.table_only:  # new rows join only rows of the same weights
+        digest = (check_sandbox(recorded_sandbox(merged), args.weights, "capacity_ladder:", unrecorded_ok=False)
+                  if any(merged.values()) else sandbox_sha256(args.weights))
     base_model = None if args.table_only else load_sandbox_model(args.weights)
     if not args.table_only:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -151,11 +163,14 @@ def main(argv: list[str] | None = None) -> int:
         sets = make_sets(cfg)
         for row in todo:
             torch.manual_seed(seed)
-            done[row] = run_row(row, base_model, sets, cfg)
+            done[row] = {**run_row(row, base_model, sets, cfg), SANDBOX_KEY: digest}
             save_text(args.out, json.dumps(results, indent=1, default=float))  # the resume file: never half-written
             print(f"seed {seed} {row}: {done[row]['seconds']:.0f} s", flush=True)
     cfg = replace(LadderConfig(), families=tuple(args.families), lenses=tuple(args.lenses))
-    print(table(merge(results, args.out, extras), cfg))
+    merged = merge(results, args.out, extras)
+    recorded = recorded_sandbox(merged)
+    print(f"sandbox: SHA-256 {recorded}" if recorded else "sandbox: not recorded (rows run before session 29)")
+    print(table(merged, cfg))
     return 0
 
 

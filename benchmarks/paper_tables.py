@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 import torch
-from result_files import read_run, same_numbers
+from result_files import SANDBOX_KEY, check_sandbox, one_sandbox, read_run, same_numbers, sandbox_sha256
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic.sandbox import load_sandbox_model
@@ -99,7 +99,8 @@ def merge_runs(paths) -> dict[str, dict]:
     """The rows of several runs' JSON files as one ``{seed: {variant: row}}``; later files add what earlier lack.
 
     A seed and variant found in two files must hold the same numbers: two different rows under one name
-    mean two different runs, and keeping either silently would report a table no single command made.
+    mean two different runs, and keeping either silently would report a table no single command made; so do rows
+    of two different sandboxes (each row records its weights' SHA-256), whatever their names.
     """
     merged: dict[str, dict] = {}
     origin: dict[tuple[str, str], str] = {}
@@ -118,7 +119,13 @@ def merge_runs(paths) -> dict[str, dict]:
                     raise SystemExit(f"paper_tables: seed {seed} variant {variant!r} differs between "
                                      f"{origin[seed, variant]} and {path}; merge runs of different variants, "
                                      "or drop one of the two files")
+    one_sandbox([(origin[seed, v], row) for seed, rows in merged.items() for v, row in rows.items()], "paper_tables:")
     return merged
+
+
+def recorded_sandbox(raw: dict) -> str | None:
+    """The weights digest the rows of ``raw`` (one sandbox's, as ``merge_runs`` left them) record, if any."""
+    return next((row.get(SANDBOX_KEY) for rows in raw.values() for row in rows.values()), None)
 
 
 def sandbox_name(model) -> str:
@@ -129,7 +136,7 @@ def sandbox_name(model) -> str:
     return f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f}M sandbox ({stem}, patch {c.patch_size}, {decoder})"
 
 
-def report(raw: dict, args, cfg, seconds: float, model) -> str:
+def report(raw: dict, args, cfg, seconds: float, model, digest: str | None) -> str:
     seeds = list(raw)
     share = ex.parameter_share(model, cfg)
     duration = "" if math.isnan(seconds) else f"{seconds / 60:.0f} min. "
@@ -144,7 +151,8 @@ def report(raw: dict, args, cfg, seconds: float, model) -> str:
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
         f"Command: `{cmd}` — {len(seeds)} seed{'s' if len(seeds) > 1 else ''}, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
-        f"{duration}{sandbox_name(model)}, weights `{args.weights or 'shipped'}` ({share * 100:.3f}% of its parameters are "
+        f"{duration}{sandbox_name(model)}, weights `{args.weights or 'shipped'}` """
+        f"({f'SHA-256 {digest[:12]}...' if digest else 'SHA-256 not recorded by this older run'}; {share * 100:.3f}% of its parameters are "
         f"tokens at m={cfg.m}); "
         f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
         f"{cfg.source_fov}°); {cfg.test_images} held-out renders per family and camera; {cfg.steps} steps at batch "
@@ -241,10 +249,15 @@ def main() -> None:
         if incomplete:  # an interrupted run: report the seeds that have every variant
             print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
             raw = {seed: rows for seed, rows in raw.items() if seed not in incomplete}
+        digest = check_sandbox(recorded_sandbox(raw), args.weights, "paper_tables:", unrecorded_ok=True)
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-        save_text(args.out, report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights)))
+        save_text(args.out, report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights),
+                                   recorded_sandbox(raw) and digest))
         return
 
+    # before hours of variants: new rows join only rows of the same weights
+    digest = (check_sandbox(recorded_sandbox(raw), args.weights, "paper_tables:", unrecorded_ok=False) if raw
+              else sandbox_sha256(args.weights))
     started = time.perf_counter()
     model = load_sandbox_model(args.weights)
     json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -259,13 +272,13 @@ def main() -> None:
         for name in [v for v in args.variants if v not in done]:
             variant, overrides = VARIANTS[name]
             t0 = time.perf_counter()
-            done[name] = ex.run_variant(variant, model, train_set, tests, cfg, **overrides)
+            done[name] = {**ex.run_variant(variant, model, train_set, tests, cfg, **overrides), SANDBOX_KEY: digest}
             print(f"seed {seed} {name}: {time.perf_counter() - t0:.0f} s", flush=True)
             # json.dumps, not save_json: NaN stays NaN (save_json writes null). Atomic: an interruption mid-write
             # leaves the last whole file, so partial results survive it
             save_text(json_path, json.dumps(raw, indent=1))
     cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-    text = report(raw, args, cfg, time.perf_counter() - started, model)
+    text = report(raw, args, cfg, time.perf_counter() - started, model, digest)
     save_text(args.out, text)
     print(text)
 

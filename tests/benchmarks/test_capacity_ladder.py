@@ -86,3 +86,22 @@ def test_an_unreadable_out_file_is_named_and_left_alone(tmp_path):
     with pytest.raises(SystemExit, match=f"--out {out} is not JSON"):
         capacity_ladder.main(["--out", str(out), "--steps", "1"])
     assert out.read_text() == "{half"
+
+
+def test_rows_of_two_sandboxes_are_refused_and_one_sandbox_is_named(tmp_path, capsys):
+    a = {"0": {"base": {**_row(0.2), "sandbox_sha256": "a" * 64}}}
+    b = {"1": {"base": {**_row(0.2), "sandbox_sha256": "b" * 64}}}  # another seed, another model
+    with pytest.raises(SystemExit, match=r"results0.json has rows of sandbox sha256 aaaaaaaaaaaa... and .*results1.json"):
+        _table(tmp_path, capsys, a, b)
+    assert f"sandbox: SHA-256 {'a' * 64}" in _table(tmp_path, capsys, a)
+    assert "sandbox: not recorded" in _table(tmp_path, capsys, {"0": {"base": _row(0.2)}})
+
+
+def test_new_rows_join_only_rows_of_the_same_weights(tmp_path):
+    out = tmp_path / "run.json"
+    for rows, message in [({"0": {"base": _row(0.2)}}, "record no sandbox"),
+                          ({"0": {"base": {**_row(0.2), "sandbox_sha256": "c" * 64}}}, "ran on sandbox sha256 cccc")]:
+        out.write_text(json.dumps(rows))
+        with pytest.raises(SystemExit, match=message):
+            capacity_ladder.main(["--out", str(out), "--steps", "1", "--seeds", "1"])
+        assert json.loads(out.read_text()) == rows  # nothing ran, nothing written

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import paper_tables
 import pytest
+from result_files import SANDBOX_KEY, sandbox_sha256
 
 ALL = ["base", "tokens", "finetune", "rectify", "single+l1", "single+logl1", "fisheye-frame", "shared", "supervised"]
 
@@ -20,6 +21,9 @@ def test_runs_reports_and_resumes_without_rendering_complete_seeds(tmp_path, mon
     assert set(raw) == {"0"} and set(raw["0"]) == set(ALL)
     text = out.read_text()
     assert "## Table 1" in text and "--seeds 0 " in text and "--train-images 16" in text and "weights `shipped`" in text
+    shipped = sandbox_sha256(None)
+    assert all(row[SANDBOX_KEY] == shipped for row in raw["0"].values())  # each row names the model it ran on
+    assert f"SHA-256 {shipped[:12]}..." in text
 
     renders = []
     original = paper_tables.ex.make_train_set
@@ -116,4 +120,57 @@ def test_report_only_without_results_says_where_it_looked(tmp_path, monkeypatch)
     out = tmp_path / "none.md"
     monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--report-only", "--out", str(out)])
     with pytest.raises(SystemExit, match=f"no results at {out.with_suffix('.json')}"):
+        paper_tables.main()
+
+
+def _recorded(path: Path, digest: str) -> Path:
+    """``path``'s rows marked as run on the sandbox with ``digest``."""
+    raw = json.loads(path.read_text())
+    path.write_text(json.dumps({seed: {v: {**row, SANDBOX_KEY: digest} for v, row in rows.items()}
+                                for seed, rows in raw.items()}, indent=1))
+    return path
+
+
+def test_merge_refuses_rows_of_two_sandboxes_even_under_different_names(tmp_path, monkeypatch):
+    _, (a, b) = _split_seed_1(tmp_path)
+    _recorded(a, "a" * 64), _recorded(b, "b" * 64)  # seed 1's halves, run on two models
+    out = tmp_path / "merged.md"
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--merge", str(a), str(b), "--report-only", "--out", str(out)])
+    with pytest.raises(SystemExit, match=f"{a} has rows of sandbox sha256 aaaaaaaaaaaa... and {b} rows of "
+                                         "sandbox sha256 bbbbbbbbbbbb"):
+        paper_tables.main()
+    assert not out.exists() and not out.with_suffix(".json").exists()
+    (tmp_path / "old").mkdir()
+    _, (a, b) = _split_seed_1(tmp_path / "old")
+    _recorded(a, "a" * 64)  # a recorded run beside one that names no model
+    with pytest.raises(SystemExit, match=f"{a} has rows of sandbox .* {b} rows of sandbox \\(not recorded\\)"):
+        paper_tables.merge_runs([a, b])
+
+
+def test_a_run_will_not_add_rows_to_results_of_another_sandbox(tmp_path, monkeypatch):
+    out = tmp_path / "paper.md"
+    json_path = out.with_suffix(".json")
+    json_path.write_text(COMMITTED.read_text())  # rows that record no model (session 16's)
+    before = json_path.read_bytes()
+    renders = []
+    monkeypatch.setattr(paper_tables.ex, "make_train_set", lambda cfg: renders.append(cfg.seed))
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--seeds", "3", "--variants", "base", "--out", str(out)])
+    with pytest.raises(SystemExit, match="record no sandbox .* write this run to a new --out"):
+        paper_tables.main()
+    _recorded(json_path, "c" * 64)
+    recorded = json_path.read_bytes()
+    with pytest.raises(SystemExit, match="ran on sandbox sha256 cccccccccccc..., but --weights the shipped sandbox"):
+        paper_tables.main()
+    assert renders == [] and json_path.read_bytes() == recorded and not out.exists()
+    assert before != recorded
+
+
+def test_report_only_says_when_the_rows_name_no_sandbox_and_refuses_other_weights(tmp_path, monkeypatch):
+    out = tmp_path / "old.md"
+    out.with_suffix(".json").write_text(COMMITTED.read_text())
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--report-only", "--out", str(out)])
+    paper_tables.main()
+    assert "SHA-256 not recorded by this older run" in out.read_text()
+    _recorded(out.with_suffix(".json"), "d" * 64)
+    with pytest.raises(SystemExit, match="ran on sandbox sha256 dddddddddddd"):
         paper_tables.main()
