@@ -57,6 +57,8 @@ VARIANTS = {
     "decoder-lora": ("tokens", {"adapt": "decoder", "decoder_kind": "lora"}),
     "tokens+decoder-lora": ("tokens", {"adapt": "tokens+decoder", "decoder_kind": "lora"}),
 }
+# the variants every report needs (the knobs' section is printed when a run has them)
+REPORTED = ["base", "tokens", "finetune", "rectify", "single+l1", "single+logl1", "fisheye-frame", "shared", "supervised"]
 KNOBS = ["tokens-fov-sampler", "tokens-lr1e-2", "tokens-m32", "decoder-lora", "tokens+decoder-lora"]
 FISHEYE = ["kb-paper", "kb-120", "kb-160", "unified-150"]
 
@@ -277,6 +279,12 @@ def main() -> None:
             # json.dumps, not save_json: NaN stays NaN (save_json writes null). Atomic: an interruption mid-write
             # leaves the last whole file, so partial results survive it
             save_text(json_path, json.dumps(raw, indent=1))
+    lacking = [v for v in REPORTED if any(v not in rows for rows in raw.values())]
+    if lacking:  # one part of a run split over processes: its rows are saved, the report comes from --merge
+        print(f"paper_tables: rows saved to {json_path}; no report, since it needs variants {lacking} as well: run them "
+              f"into another --out and combine with --merge {json_path} OTHER.json --report-only --out REPORT.md",
+              file=sys.stderr)
+        return
     cfg = ex.ExperimentConfig(seed=0, steps=args.steps, test_images=args.test_images, train_images=args.train_images)
     text = report(raw, args, cfg, time.perf_counter() - started, model, digest)
     save_text(args.out, text)

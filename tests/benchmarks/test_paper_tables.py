@@ -174,3 +174,13 @@ def test_report_only_says_when_the_rows_name_no_sandbox_and_refuses_other_weight
     _recorded(out.with_suffix(".json"), "d" * 64)
     with pytest.raises(SystemExit, match="ran on sandbox sha256 dddddddddddd"):
         paper_tables.main()
+
+
+def test_a_run_of_some_variants_saves_its_rows_and_says_how_to_report_them(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "half.md"
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--seeds", "0", "--steps", "1", "--test-images", "1",
+                                      "--train-images", "16", "--variants", "base", "--out", str(out)])
+    paper_tables.main()  # not a KeyError on the rows the report needs
+    assert set(json.loads(out.with_suffix(".json").read_text())["0"]) == {"base"} and not out.exists()
+    err = capsys.readouterr().err
+    assert "needs variants ['tokens', 'finetune'," in err and f"--merge {out.with_suffix('.json')} OTHER.json" in err
