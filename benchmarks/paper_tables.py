@@ -153,7 +153,7 @@ def report(raw: dict, args, cfg, seconds: float, model, digest: str | None) -> s
         "# Paper tables in miniature (synthetic world, sandbox model)",
         "",
         f"Command: `{cmd}` — {len(seeds)} seed{'s' if len(seeds) > 1 else ''}, mean ± std. Machine: 2-core CPU dev box (shared with other jobs), "
-        f"{duration}{sandbox_name(model)}, weights `{args.weights or 'shipped'}` """
+        f"{duration}{sandbox_name(model)}, weights `{args.weights or 'shipped'}` "
         f"({f'SHA-256 {digest[:12]}...' if digest else 'SHA-256 not recorded by this older run'}; {share * 100:.3f}% of its parameters are "
         f"tokens at m={cfg.m}); "
         f"{cfg.size}x{cfg.size} renders; {cfg.train_images} perspective training renders (source FOV "
