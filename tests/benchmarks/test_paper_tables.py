@@ -184,3 +184,17 @@ def test_a_run_of_some_variants_saves_its_rows_and_says_how_to_report_them(tmp_p
     assert set(json.loads(out.with_suffix(".json").read_text())["0"]) == {"base"} and not out.exists()
     err = capsys.readouterr().err
     assert "needs variants ['tokens', 'finetune'," in err and f"--merge {out.with_suffix('.json')} OTHER.json" in err
+
+
+def test_the_committed_session_29_tables_ran_on_the_shipped_sandbox_and_report_what_their_rows_hold(tmp_path, monkeypatch):
+    committed = COMMITTED.with_name("RESULTS_paper_s29.json")
+    raw = json.loads(committed.read_text())
+    assert set(raw) == {"0", "1", "2"} and all(set(rows) == set(paper_tables.VARIANTS) for rows in raw.values())
+    assert {row[SANDBOX_KEY] for rows in raw.values() for row in rows.values()} == {sandbox_sha256(None)}, (
+        "the shipped sandbox changed: the paper tables (and the README's token rows) are another model's")
+    out = tmp_path / "again.md"
+    out.with_suffix(".json").write_text(committed.read_text())
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--report-only", "--out", str(out)])
+    paper_tables.main()
+    tables = committed.with_suffix(".md").read_text().split("\n", 3)[3]
+    assert out.read_text().split("\n", 3)[3] == tables  # the report is its JSON's
