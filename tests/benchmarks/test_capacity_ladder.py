@@ -105,3 +105,16 @@ def test_new_rows_join_only_rows_of_the_same_weights(tmp_path):
         with pytest.raises(SystemExit, match=message):
             capacity_ladder.main(["--out", str(out), "--steps", "1", "--seeds", "1"])
         assert json.loads(out.read_text()) == rows  # nothing ran, nothing written
+
+
+def test_the_committed_session_29_ladder_ran_on_the_shipped_sandbox(capsys):
+    from pathlib import Path
+
+    from result_files import SANDBOX_KEY, sandbox_sha256
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "RESULTS_ladder_s29.json"
+    seeds = json.loads(path.read_text())["seeds"]
+    assert set(seeds) == {"0", "1", "2"} and {len(rows) for rows in seeds.values()} == {6}
+    assert {r[SANDBOX_KEY] for rows in seeds.values() for r in rows.values()} == {sandbox_sha256(None)}
+    assert capacity_ladder.main(["--table-only", "--out", str(path)]) == 0
+    assert "| oracle: tokens m=8 | 8,192 | yes | 0.118 ± 0.005 (12% ± 8) |" in capsys.readouterr().out
