@@ -22,7 +22,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from result_files import SANDBOX_KEY, check_sandbox, one_sandbox, read_run, same_numbers, sandbox_sha256
+from result_files import (
+    SANDBOX_KEY,
+    check_sandbox,
+    one_sandbox,
+    read_run,
+    recorded_sandbox,
+    same_numbers,
+    sandbox_sha256,
+)
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic import load_sandbox_model
@@ -122,11 +130,6 @@ def merge(results: dict[str, dict], out: Path, extras: list[tuple[Path, dict[str
     return merged
 
 
-def recorded_sandbox(results: dict[str, dict]) -> str | None:
-    """The weights digest the rows of ``results`` (one sandbox's, as ``merge`` left them) record, if any."""
-    return next((r.get(SANDBOX_KEY) for rows in results.values() for r in rows.values()), None)
-
-
 def _untimed(result: dict) -> dict:
     return {k: v for k, v in result.items() if k != "seconds"}
 
@@ -146,12 +149,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     extras = [(path, read_results(path, "--merge")[0]) for path in args.merge]  # read before hours of rows
     merged = merge(results, args.out, extras)  # and refused now if they disagree with --out
-    digest = None
+    digest = base_model = None
     if not args.table_only:  # new rows join only rows of the same weights
         digest = (check_sandbox(recorded_sandbox(merged), args.weights, "capacity_ladder:", unrecorded_ok=False)
                   if any(merged.values()) else sandbox_sha256(args.weights))
-    base_model = None if args.table_only else load_sandbox_model(args.weights)
-    if not args.table_only:
+        base_model = load_sandbox_model(args.weights)
         args.out.parent.mkdir(parents=True, exist_ok=True)
     for seed in [] if args.table_only else args.seeds:
         cfg = LadderConfig(families=tuple(args.families), lenses=tuple(args.lenses), steps=args.steps,

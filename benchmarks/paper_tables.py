@@ -32,7 +32,15 @@ import time
 from pathlib import Path
 
 import torch
-from result_files import SANDBOX_KEY, check_sandbox, one_sandbox, read_run, same_numbers, sandbox_sha256
+from result_files import (
+    SANDBOX_KEY,
+    check_sandbox,
+    one_sandbox,
+    read_run,
+    recorded_sandbox,
+    same_numbers,
+    sandbox_sha256,
+)
 
 from tokenadapt.recipe.files import save_text
 from tokenadapt.synthetic.sandbox import load_sandbox_model
@@ -123,11 +131,6 @@ def merge_runs(paths) -> dict[str, dict]:
                                      "or drop one of the two files")
     one_sandbox([(origin[seed, v], row) for seed, rows in merged.items() for v, row in rows.items()], "paper_tables:")
     return merged
-
-
-def recorded_sandbox(raw: dict) -> str | None:
-    """The weights digest the rows of ``raw`` (one sandbox's, as ``merge_runs`` left them) record, if any."""
-    return next((row.get(SANDBOX_KEY) for rows in raw.values() for row in rows.values()), None)
 
 
 def sandbox_name(model) -> str:
@@ -251,10 +254,10 @@ def main() -> None:
         if incomplete:  # an interrupted run: report the seeds that have every variant
             print(f"paper_tables: seeds {incomplete} lack some of --variants; reporting the others", file=sys.stderr)
             raw = {seed: rows for seed, rows in raw.items() if seed not in incomplete}
-        digest = check_sandbox(recorded_sandbox(raw), args.weights, "paper_tables:", unrecorded_ok=True)
+        recorded = recorded_sandbox(raw)
+        check_sandbox(recorded, args.weights, "paper_tables:", unrecorded_ok=True)
         cfg = ex.ExperimentConfig(steps=args.steps, test_images=args.test_images, train_images=args.train_images)
-        save_text(args.out, report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights),
-                                   recorded_sandbox(raw) and digest))
+        save_text(args.out, report(raw, args, cfg, float("nan"), load_sandbox_model(args.weights), recorded))
         return
 
     # before hours of variants: new rows join only rows of the same weights

@@ -44,10 +44,10 @@ def sandbox_sha256(weights: str | Path | None) -> str:
     return digest.hexdigest()
 
 
-def one_sandbox(rows: list[tuple[str, dict]], who: str) -> str | None:
-    """The sandbox digest that every ``(file, row)`` records, or ``None`` when none records one (runs made before
-    rows recorded it). Rows from two sandboxes, or recorded rows beside unrecorded ones, stop the script naming a
-    file of each: a table mixing them would report what no single model did."""
+def one_sandbox(rows: list[tuple[str, dict]], who: str) -> None:
+    """Check that every ``(file, row)`` records one sandbox digest, or none does (runs made before rows recorded it).
+    Rows from two sandboxes, or recorded rows beside unrecorded ones, stop the script naming a file of each: a table
+    mixing them would report what no single model did."""
     seen: dict[str | None, str] = {}
     for path, row in rows:
         seen.setdefault(row.get(SANDBOX_KEY), path)
@@ -55,7 +55,12 @@ def one_sandbox(rows: list[tuple[str, dict]], who: str) -> str | None:
         (a, path_a), (b, path_b) = list(seen.items())[:2]
         raise SystemExit(f"{who} {path_a} has rows of sandbox {_short(a)} and {path_b} rows of sandbox {_short(b)}; "
                          "combine runs made on one sandbox (--weights), or run the missing rows again on it")
-    return next(iter(seen), None)
+
+
+def recorded_sandbox(seeds: dict[str, dict]) -> str | None:
+    """The weights digest the rows of ``{seed: {name: row}}`` record (one sandbox's, as ``one_sandbox`` checked), or
+    ``None`` when they record none."""
+    return next((row.get(SANDBOX_KEY) for rows in seeds.values() for row in rows.values()), None)
 
 
 def check_sandbox(recorded: str | None, weights: str | Path | None, who: str, *, unrecorded_ok: bool) -> str:

@@ -133,7 +133,8 @@ def _recorded(path: Path, digest: str) -> Path:
 
 def test_merge_refuses_rows_of_two_sandboxes_even_under_different_names(tmp_path, monkeypatch):
     _, (a, b) = _split_seed_1(tmp_path)
-    _recorded(a, "a" * 64), _recorded(b, "b" * 64)  # seed 1's halves, run on two models
+    _recorded(a, "a" * 64)  # seed 1's halves, run on two models
+    _recorded(b, "b" * 64)
     out = tmp_path / "merged.md"
     monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--merge", str(a), str(b), "--report-only", "--out", str(out)])
     with pytest.raises(SystemExit, match=f"{a} has rows of sandbox sha256 aaaaaaaaaaaa... and {b} rows of "
