@@ -197,21 +197,23 @@ def test_a_run_without_out_or_table_only_is_refused(capsys):
     assert info.value.code == 2 and "--out is required" in capsys.readouterr().err
 
 
-NINE_RATIOS = {  # zero-shot-9, step 16,000 (sessions 20-26; avenue's model is the zero-shot recipe's, session 26)
+NINE_RATIOS = {  # zero-shot-9, step 16,000 (sessions 20-30; avenue's model is the zero-shot recipe's, session 26)
     "town": [0.39, 0.52], "tabletop": [0.58, 0.59], "clutter": [0.78, 0.73], "terrain": [0.69, 0.71],
     "shaped_room": [0.73, 0.68], "room": [0.54, 0.54], "avenue": [0.55, 0.60], "street": [0.37, 0.62],
+    "corridor": [0.57, 0.57],
 }
 NINE = sorted((Path(__file__).resolve().parents[2] / "benchmarks").glob("RESULTS_lofo9_s*.json"))
 
 
 def test_table_only_of_the_committed_zero_shot_9_runs_counts_nine_families(capsys):
-    assert NINE  # sessions 20-26: town, tabletop, clutter, terrain, shaped rooms, rooms, avenue, street held out of zero-shot-9
+    assert NINE  # sessions 20-30: every family held out of zero-shot-9 once
     assert lofo.main(["--table-only", *map(str, NINE)]) == 0
     out = capsys.readouterr().out
     results, _, recipe = lofo.combine(NINE)
-    assert recipe == "zero-shot-9" and set(NINE_RATIOS) <= set(results)
+    assert recipe == "zero-shot-9" and set(results) == set(NINE_RATIOS)
     passed = [f for f, lenses in results.items() if all(zero_shot.credible(r) for r in lenses.values())]
-    assert f"Recipe zero-shot-9: {len(passed)} of 9 families pass the bar" in out
+    assert len(passed) == 9 and "Recipe zero-shot-9: 9 of 9 families pass the bar" in out
+    assert "not held out yet" not in out
     for family, expected in NINE_RATIOS.items():  # what RESULTS.md sessions 20-26 say
         row = results[family]["pinhole 70"]
         assert prior_ratios(row) == expected

@@ -220,8 +220,10 @@ SNAPSHOTS = {  # zero-shot-9 hold-outs at steps 4,000, 8,000 and 12,000 (their f
         [[0.88, 0.82], [0.84, 0.78], [0.75, 0.70]], [32, 25, 16]),
     ("RESULTS_zero_shot_s25_room9_step{}.json", "room"): ([[0.72, 0.71], [0.60, 0.59], [0.55, 0.54]], [39, 24, 18]),
     ("RESULTS_zero_shot_s26_street9_step{}.json", "street"): ([[0.50, 0.83], [0.36, 0.60], [0.39, 0.64]], [30, 7, 1]),
-    ("RESULTS_zero_shot_s28_corridor9_step{}.json", "corridor"): (
+    ("RESULTS_zero_shot_s28_corridor9_step{}.json", "corridor"): (  # sessions 26-28, one thread
         [[0.76, 0.76], [0.70, 0.70], [0.61, 0.62]], [36, 25, 19]),
+    ("RESULTS_zero_shot_s30_corridor9_step{}.json", "corridor"): (  # the same command on two threads
+        [[0.74, 0.75], [0.70, 0.71], [0.57, 0.57]], [38, 31, 15]),
 }
 
 
