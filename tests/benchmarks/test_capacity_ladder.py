@@ -1,9 +1,11 @@
 """benchmarks/capacity_ladder.py --table-only: rows of several results files in one table."""
 
 import json
+from pathlib import Path
 
 import capacity_ladder
 import pytest
+from result_files import SANDBOX_KEY, sandbox_sha256
 
 
 def _row(fish: float, persp: float = 0.1) -> dict:
@@ -108,10 +110,6 @@ def test_new_rows_join_only_rows_of_the_same_weights(tmp_path):
 
 
 def test_the_committed_session_29_ladder_ran_on_the_shipped_sandbox(capsys):
-    from pathlib import Path
-
-    from result_files import SANDBOX_KEY, sandbox_sha256
-
     path = Path(__file__).resolve().parents[2] / "benchmarks" / "RESULTS_ladder_s29.json"
     seeds = json.loads(path.read_text())["seeds"]
     assert set(seeds) == {"0", "1", "2"} and {len(rows) for rows in seeds.values()} == {6}
